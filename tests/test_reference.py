@@ -261,8 +261,8 @@ def test_integrator_failure(monkeypatch):
     then shrinks its step below the spacing of floats and gives up)."""
     rhs = reference._stance_rhs
 
-    def nan_rhs(t, s, P, beta):
-        out = rhs(t, s, P, beta)
+    def nan_rhs(t, s, P, beta, sign):
+        out = rhs(t, s, P, beta, sign)
         if t > 0.05:
             out[1] = math.nan
         return out

@@ -61,7 +61,7 @@ FLOAT_KEYS = ("dx", "xd_next", "y_rel_next", "E", "E_spring", "E_Pb", "E_Pt",
 """Names of the float outputs of :func:`step_flat` (all NaN on failure)."""
 
 
-def _stance_rhs(t, s, P, beta):
+def _stance_rhs(t, s, P, beta, sign):
     """Right-hand side of the stance ODE (MODEL.md, step 2).
 
     Parameters
@@ -74,6 +74,11 @@ def _stance_rhs(t, s, P, beta):
         Constant actuator force of the phase (``Pb`` or ``Pt``).
     beta : float
         Leg gain ``k l0 / (m g)``.
+    sign : float
+        -1 in compression, +1 in restitution: the sign of ``l'`` throughout
+        the phase (its events end it where ``l'`` would change sign), so
+        ``|l'| = sign * l'`` there. Writing the integrand that way keeps it
+        smooth across the phase's last step, which may overshoot the event.
 
     Returns
     -------
@@ -83,7 +88,7 @@ def _stance_rhs(t, s, P, beta):
     l, ld, q, qd = float(s[0]), float(s[1]), float(s[2]), float(s[3])
     spring = beta * (1.0 - l)
     F = P + spring
-    ald = abs(ld)
+    ald = sign * ld
     return [ld,
             l * qd * qd - math.cos(q) + F,
             qd,
@@ -138,7 +143,7 @@ _RESTITUTION_EVENTS = (
 )
 
 
-def _phase(s0, P, beta, rtol, atol, events):
+def _phase(s0, P, beta, rtol, atol, events, sign):
     """Integrate one stance phase until its first terminal event.
 
     Parameters
@@ -154,6 +159,8 @@ def _phase(s0, P, beta, rtol, atol, events):
     events : sequence of (callable, int or None)
         Terminal events and the status each one means (``None``: the phase
         ended as it should).
+    sign : float
+        Sign of ``l'`` in the phase (see :func:`_stance_rhs`).
 
     Returns
     -------
@@ -168,7 +175,7 @@ def _phase(s0, P, beta, rtol, atol, events):
     """
     nan_state = np.full(6, np.nan)
     try:
-        sol = solve_ivp(lambda t, s: _stance_rhs(t, s, P, beta),
+        sol = solve_ivp(lambda t, s: _stance_rhs(t, s, P, beta, sign),
                         (0.0, STANCE_TIME_MAX), s0,
                         method="DOP853", rtol=rtol, atol=atol,
                         events=[ev for ev, _ in events])
@@ -270,7 +277,7 @@ def step_flat(q, beta=BETA, rtol=1e-12, atol=1e-12):
     # Compression.
     s0 = np.array([1.0, ld0, theta, qd0, 0.0, 0.0])
     status, t_comp, s_c, nfev_c = _phase(s0, Pb, beta, rtol, atol,
-                                         _COMPRESSION_EVENTS)
+                                         _COMPRESSION_EVENTS, -1.0)
     if status is not None:
         return _failed(status, nfev_c)
     l_min = float(s_c[0])
@@ -278,7 +285,7 @@ def step_flat(q, beta=BETA, rtol=1e-12, atol=1e-12):
 
     # Restitution: same state, time reset to 0.
     status, t_rest, s_r, nfev_r = _phase(s_c, Pt, beta, rtol, atol,
-                                         _RESTITUTION_EVENTS)
+                                         _RESTITUTION_EVENTS, 1.0)
     nfev = nfev_c + nfev_r
     if status is not None:
         return _failed(status, nfev)

@@ -15,6 +15,8 @@ energy of a step is integrated rather than assumed::
     W_spring' = beta (1 - l) |l'|          (the actuator's spring-like part)
     W_travel' = |l'|                       (leg travel; E_P = P * travel)
 
+with |l'| written as -l' in compression and +l' in restitution.
+
 Compression runs from touchdown to the first l' = 0 (rising), restitution
 from there to l = 1 (rising). Failure events end a phase early: the leg
 below LEG_FLOOR, the hip at the contact height (l cos q = 0), the leg
@@ -50,8 +52,15 @@ MAX_STEPS = 100_000      # accepted + rejected steps per phase before giving up
 
 
 @njit(cache=True)
-def stance_rhs(s, force, beta, out):
-    """Right-hand side of the stance state; ``force`` is Pb or Pt."""
+def stance_rhs(s, force, sign, beta, out):
+    """Right-hand side of the stance state.
+
+    ``force`` is Pb or Pt; ``sign`` is -1 in compression and +1 in
+    restitution, the sign l' keeps throughout the phase (the phase events end
+    it where l' would change sign), so |l'| = sign * l' there. Written that
+    way the work integrands stay smooth over the phase's last step, which
+    overshoots the event; |l'| would put a kink inside it and cost ~1e-9.
+    """
     l = s[L]
     ld = s[LD]
     q = s[Q]
@@ -61,7 +70,7 @@ def stance_rhs(s, force, beta, out):
     out[LD] = l * qd * qd - np.cos(q) + force + spring
     out[Q] = qd
     out[QD] = (-2.0 * ld * qd + np.sin(q)) / l
-    travel = abs(ld)
+    travel = sign * ld
     out[W_SPRING] = spring * travel
     out[W_TRAVEL] = travel
 
@@ -125,7 +134,7 @@ def locate_event(kind, F, y_old, g_old, g_new, xtol, work):
 
 
 @njit(cache=True)
-def integrate_phase(s0, force, beta, events, directions, t_max, rtol, atol,
+def integrate_phase(s0, force, sign, beta, events, directions, t_max, rtol, atol,
                     s_end, rec_t, rec_y, rec_F):
     """Integrate stance from ``s0`` until the first of ``events`` or ``t_max``.
 
@@ -135,6 +144,8 @@ def integrate_phase(s0, force, beta, events, directions, t_max, rtol, atol,
         State at the start of the phase (time 0).
     force : float
         Constant actuator force of the phase (Pb or Pt).
+    sign : float
+        Sign of l' in the phase: -1 compression, +1 restitution.
     events, directions : ndarray of int, shape (k,)
         Event kinds (EV_*) watched in this phase and their directions.
     t_max : float
@@ -170,13 +181,13 @@ def integrate_phase(s0, force, beta, events, directions, t_max, rtol, atol,
     record = rec_t.shape[0] > 0
     max_rec = rec_t.shape[0]
 
-    stance_rhs(y, force, beta, K[0])
+    stance_rhs(y, force, sign, beta, K[0])
     for k in range(n_ev):
         g_old[k] = event_value(events[k], y)
 
     # Hairer's initial step (the f1 probe needs one right-hand side call).
     h0 = rk.initial_step_guess(y, K[0], rtol, atol, t_max, scale, tmp)
-    stance_rhs(tmp, force, beta, y_new)
+    stance_rhs(tmp, force, sign, beta, y_new)
     h_abs = rk.initial_step_finish(h0, K[0], y_new, scale, t_max)
 
     t = 0.0
@@ -199,9 +210,9 @@ def integrate_phase(s0, force, beta, events, directions, t_max, rtol, atol,
 
         for s in range(1, rk.N_STAGES):
             rk.stage_state(y, h, K, s, tmp)
-            stance_rhs(tmp, force, beta, K[s])
+            stance_rhs(tmp, force, sign, beta, K[s])
         rk.propagate(y, h, K, y_new)
-        stance_rhs(y_new, force, beta, K[rk.N_STAGES])
+        stance_rhs(y_new, force, sign, beta, K[rk.N_STAGES])
         err = rk.error_norm(y, y_new, h, K, rtol, atol)
         factor = rk.step_factor(err, rejected)
         if err >= 1.0:
@@ -217,7 +228,7 @@ def integrate_phase(s0, force, beta, events, directions, t_max, rtol, atol,
             g_new[k] = event_value(events[k], y_new)
             if rk.crossed(g_old[k], g_new[k], directions[k]):
                 if not dense_ready:
-                    _dense(y, y_new, h, K, Fd, force, beta, tmp)
+                    _dense(y, y_new, h, K, Fd, force, sign, beta, tmp)
                     dense_ready = True
                 x = locate_event(events[k], Fd, y, g_old[k], g_new[k],
                                  rk.ROOT_XTOL * max(1.0, t_new) / h, tmp)
@@ -226,7 +237,7 @@ def integrate_phase(s0, force, beta, events, directions, t_max, rtol, atol,
                     first = k
         if record and n_acc < max_rec:
             if not dense_ready:
-                _dense(y, y_new, h, K, Fd, force, beta, tmp)
+                _dense(y, y_new, h, K, Fd, force, sign, beta, tmp)
                 dense_ready = True
             rec_t[n_acc, 0] = t
             rec_t[n_acc, 1] = h
@@ -248,9 +259,9 @@ def integrate_phase(s0, force, beta, events, directions, t_max, rtol, atol,
 
 
 @njit(cache=True)
-def _dense(y, y_new, h, K, Fd, force, beta, tmp):
+def _dense(y, y_new, h, K, Fd, force, sign, beta, tmp):
     """Evaluate the three dense-output stages and the interpolant coefficients."""
     for s in range(rk.N_STAGES + 1, rk.N_STAGES_EXTENDED):
         rk.stage_state(y, h, K, s, tmp)
-        stance_rhs(tmp, force, beta, K[s])
+        stance_rhs(tmp, force, sign, beta, K[s])
     rk.dense_coefficients(y, y_new, h, K, Fd)

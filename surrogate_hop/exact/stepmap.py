@@ -97,7 +97,7 @@ def flat_step(xd, y_rel, theta, Pb, Pt, beta, rtol, atol, out,
 
     s_mid = np.empty(st.N_STATE)
     outcome, t_comp, n1 = st.integrate_phase(
-        s0, Pb, beta, st.COMPRESSION_EVENTS, st.COMPRESSION_DIRECTIONS,
+        s0, Pb, -1.0, beta, st.COMPRESSION_EVENTS, st.COMPRESSION_DIRECTIONS,
         STANCE_TIME_MAX, rtol, atol, s_mid, rec_t, rec_y, rec_F)
     if outcome != 0:
         return _phase_failure(outcome, st.COMPRESSION_EVENTS)
@@ -105,7 +105,7 @@ def flat_step(xd, y_rel, theta, Pb, Pt, beta, rtol, atol, out,
 
     s_to = np.empty(st.N_STATE)
     outcome, t_rest, n2 = st.integrate_phase(
-        s_mid, Pt, beta, st.RESTITUTION_EVENTS, st.RESTITUTION_DIRECTIONS,
+        s_mid, Pt, 1.0, beta, st.RESTITUTION_EVENTS, st.RESTITUTION_DIRECTIONS,
         STANCE_TIME_MAX, rtol, atol, s_to, rec_t2, rec_y2, rec_F2)
     if outcome != 0:
         return _phase_failure(outcome, st.RESTITUTION_EVENTS)

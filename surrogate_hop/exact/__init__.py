@@ -187,7 +187,7 @@ def step_trajectory(z, u, terr, beta=BETA, rtol=RTOL, atol=ATOL, points_per_phas
     x_c, h_c = res.foothold
     t_td = res.t_touchdown
     m = 2000
-    recs = [(np.empty((m, 2)), np.empty((m, _st.N_STATE)), np.empty((m, 7, _st.N_STATE)))
+    recs = [(np.full((m, 2), np.inf), np.empty((m, _st.N_STATE)), np.empty((m, 7, _st.N_STATE)))
             for _ in range(2)]
     out = np.empty(_sm.N_OUT)
     _sm.flat_step(xd0, y0 - h_c, theta, Pb, Pt, float(beta), float(rtol), float(atol), out,
@@ -203,8 +203,7 @@ def step_trajectory(z, u, terr, beta=BETA, rtol=RTOL, atol=ATOL, points_per_phas
     durations = (out[_sm.T_COMPRESSION], out[_sm.T_RESTITUTION])
     for phase, ((rt, ry, rF), dur) in enumerate(zip(recs, durations), start=1):
         ts = np.linspace(0.0, dur, points_per_phase)
-        n_rec = int(np.searchsorted(rt[:, 0], dur, side="right")) if dur > 0 else 1
-        n_rec = max(1, min(n_rec, m))
+        n_rec = int(np.isfinite(rt[:, 0]).sum())  # steps the kernel recorded
         s = np.empty(_st.N_STATE)
         ls, qs = np.empty_like(ts), np.empty_like(ts)
         for j, tt in enumerate(ts):

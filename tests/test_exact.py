@@ -7,7 +7,7 @@ from scipy.optimize import fsolve
 from surrogate_hop import SurrogateHopError, exact
 from surrogate_hop.exact import dop853_coefficients as tab
 from surrogate_hop.exact import reference
-from surrogate_hop.exact.status import (BAD_INPUT, FOOT_IN_DITCH, NO_TOUCHDOWN,
+from surrogate_hop.exact.status import (BAD_INPUT, FOOT_IN_DITCH, NO_TOUCHDOWN, STATUS_CODE,
                                         OK, STATUS, TRIP)
 
 D = np.radians
@@ -54,6 +54,9 @@ def test_matches_scipy_dop853(wide):
     assert ok.sum() > 40 and (wide is False or (~ok).sum() > 20)
     assert np.max(np.abs(Y[ok] - Yr[ok])) < 1e-9
     assert np.all(np.isnan(Y[~ok]))
+    F, _ = exact.step_flat_batch(Q, full=True)
+    took_off = np.isin(status, [STATUS_CODE["no_apex"], STATUS_CODE["fell_backward"]])
+    assert np.all(np.isfinite(F[took_off, 4:])) and np.all(np.isnan(F[took_off, :4]))
 
 
 def test_parallel_equals_serial():

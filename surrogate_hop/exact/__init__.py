@@ -60,7 +60,9 @@ def step_flat_batch(Q, beta=BETA, rtol=RTOL, atol=ATOL, *, full=False, parallel=
     Y : ndarray, shape (n, 4) or (n, 16) with ``full``
         Columns (dx, xd_next, y_rel_next, E): apex-to-apex distance, next
         apex speed, next apex height above the same contact height, actuator
-        work. NaN where the step failed.
+        work. NaN where the step failed. With ``full`` the stance columns
+        (E_spring ... n_steps) are also given for steps that took off but
+        failed in flight (no_apex, fell_backward).
     status : ndarray of int64, shape (n,)
         0 = ok, else a code of ``STATUS``.
     """

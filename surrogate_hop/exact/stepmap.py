@@ -60,7 +60,10 @@ def flat_step(xd, y_rel, theta, Pb, Pt, beta, rtol, atol, out,
     beta, rtol, atol : float
         Leg gain and integrator tolerances.
     out : ndarray, shape (N_OUT,)
-        Output, columns DX ... N_STEPS; all NaN when the step fails.
+        Output, columns DX ... N_STEPS. DX, XD_NEXT, Y_REL_NEXT and ENERGY
+        are NaN unless the step succeeds; the stance columns (E_SPRING ...
+        N_STEPS) are set whenever the leg took off (status OK, NO_APEX or
+        FELL_BACKWARD) and NaN otherwise.
     rec_* : ndarray
         Optional records of the compression (rec_t, rec_y, rec_F) and
         restitution (rec_t2, ...) integrator steps, for plotting; length 0
@@ -116,29 +119,31 @@ def flat_step(xd, y_rel, theta, Pb, Pt, beta, rtol, atol, out,
     qd = s_to[st.QD]
     xd_to = -ld * np.sin(q) - qd * np.cos(q)
     yd_to = ld * np.cos(q) - qd * np.sin(q)
+    # The stance columns are filled whenever the leg took off, even when the
+    # flight that follows fails: surrogates fit them across the failure
+    # boundaries, which are just xd_to = 0 and yd_to = 0.
+    out[E_SPRING] = s_to[st.W_SPRING]
+    out[E_PB] = Pb * travel_c
+    out[E_PT] = Pt * (s_to[st.W_TRAVEL] - travel_c)
+    out[L_MIN] = s_mid[st.L]
+    out[T_TOUCHDOWN] = t_td
+    out[T_COMPRESSION] = t_comp
+    out[T_RESTITUTION] = t_rest
+    out[FOOTHOLD_OFFSET] = xd * t_td + s
+    out[Q_TAKEOFF] = q
+    out[XD_TAKEOFF] = xd_to
+    out[YD_TAKEOFF] = yd_to
+    out[N_STEPS] = n1 + n2
     if xd_to <= 0.0:
         return FELL_BACKWARD
     if yd_to <= 0.0:
         return NO_APEX
 
-    foothold = xd * t_td + s
     # Ascent: hip leaves from (x_c - sin q, cos q), apex after yd_to.
-    out[DX] = foothold - np.sin(q) + xd_to * yd_to
+    out[DX] = out[FOOTHOLD_OFFSET] - np.sin(q) + xd_to * yd_to
     out[XD_NEXT] = xd_to
     out[Y_REL_NEXT] = np.cos(q) + 0.5 * yd_to * yd_to
-    out[E_SPRING] = s_to[st.W_SPRING]
-    out[E_PB] = Pb * travel_c
-    out[E_PT] = Pt * (s_to[st.W_TRAVEL] - travel_c)
     out[ENERGY] = out[E_SPRING] + out[E_PB] + out[E_PT]
-    out[L_MIN] = s_mid[st.L]
-    out[T_TOUCHDOWN] = t_td
-    out[T_COMPRESSION] = t_comp
-    out[T_RESTITUTION] = t_rest
-    out[FOOTHOLD_OFFSET] = foothold
-    out[Q_TAKEOFF] = q
-    out[XD_TAKEOFF] = xd_to
-    out[YD_TAKEOFF] = yd_to
-    out[N_STEPS] = n1 + n2
     return OK
 
 

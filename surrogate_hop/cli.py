@@ -1,0 +1,130 @@
+"""The ``surrogate-hop`` command: run, dataset, fit, compare.
+
+Each subcommand parses its options here and calls one function of the
+package; errors a user can cause (SurrogateHopError, a missing file) are
+printed on one line and exit with status 2, an interrupt with 130.
+"""
+import argparse
+import sys
+
+from . import __version__
+from .errors import SurrogateHopError
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+def _add_common(p):
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _cmd_dataset(args):
+    from . import dataset
+
+    box = dataset.parse_box(args.box) if args.box else None
+    info = dataset.generate(
+        args.out, n=args.n, seed=args.seed, sampler=args.sampler, box=box,
+        beta=args.beta, rtol=args.rtol, atol=args.atol, chunk_size=args.chunk,
+        resume=args.resume, force=args.force, progress=not args.quiet)
+    print(info.summary())
+    return 0
+
+
+def _cmd_fit(args):
+    from . import surrogate
+
+    report = surrogate.fit_dataset(
+        args.dataset, args.out, degrees=args.degrees, cells=args.cells,
+        seed=args.seed, figures_dir=args.figures, force=args.force,
+        progress=not args.quiet)
+    print(report.table())
+    return 0
+
+
+def _degree_range(text):
+    try:
+        if "-" in text:
+            lo, hi = (int(v) for v in text.split("-"))
+            degrees = tuple(range(lo, hi + 1))
+        else:
+            degrees = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a range like 2-6 or a list like 3,5; got {text!r}")
+    if not degrees or min(degrees) < 1 or max(degrees) > 8:
+        raise argparse.ArgumentTypeError(f"degrees must lie in 1..8; got {text!r}")
+    return degrees
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="surrogate-hop",
+        description="Real-time receding-horizon planning for a 2D point-mass hopper on "
+                    "stepping stones and stairs: exact numba step map, polynomial "
+                    "surrogates, SQP on OSQP.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "dataset", help="sample the exact step map into an HDF5 dataset",
+        description="Sample the exact flat-contact step map (xd, y_rel, theta, Pb, Pt) -> "
+                    "(dx, xd_next, y_rel_next, E) over a space-filling design and write it "
+                    "to HDF5 in compressed chunks. Interrupted runs lose at most the chunk "
+                    "in flight: finish them with --resume.")
+    p.add_argument("out", help="HDF5 file to write")
+    p.add_argument("-n", type=int, default=200_000, help="number of samples (default 200000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the design (default 0)")
+    p.add_argument("--sampler", choices=("sobol", "lhs"), default="sobol",
+                   help="scrambled Sobol sequence or Latin hypercube (default sobol)")
+    p.add_argument("--box", help="input box in sampling coordinates, e.g. "
+                   "'xd=0.5:1.9,v_td=0.02:1.1,theta_deg=5:30,Pb=0:5,Pt=0:5' "
+                   "(v_td = touchdown vertical speed; default: the package's box)")
+    p.add_argument("--beta", type=float, default=40.0, help="leg gain (default 40)")
+    p.add_argument("--rtol", type=float, default=1e-12, help="DOP853 rtol (default 1e-12)")
+    p.add_argument("--atol", type=float, default=1e-12, help="DOP853 atol (default 1e-12)")
+    p.add_argument("--chunk", type=int, default=8192, help="rows per chunk (default 8192)")
+    p.add_argument("--resume", action="store_true", help="complete an interrupted file")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    _add_common(p)
+    p.set_defaults(func=_cmd_dataset)
+
+    p = sub.add_parser(
+        "fit", help="fit polynomial surrogates to a dataset",
+        description="Fit piecewise polynomial surrogates of the stance map to an HDF5 "
+                    "dataset, choose the degree on held-out data, print the accuracy "
+                    "table and write the surrogate file (and accuracy figures).")
+    p.add_argument("dataset", help="HDF5 dataset written by 'surrogate-hop dataset'")
+    p.add_argument("-o", "--out", default="surrogate.h5", help="surrogate file (default surrogate.h5)")
+    p.add_argument("--degrees", type=_degree_range, default=(2, 3, 4, 5, 6),
+                   help="polynomial degrees to try, e.g. 2-6 (default) or 4,5")
+    p.add_argument("--cells", help="cells per input, e.g. 'xd=3,v_td=3,theta=2,Pb=2,Pt=2' "
+                   "(default: the package's choice)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the train/validation/test split")
+    p.add_argument("--figures", help="folder for the accuracy figures (default: beside the output)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing surrogate file")
+    _add_common(p)
+    p.set_defaults(func=_cmd_fit)
+    return parser
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return args.func(args)
+    except SurrogateHopError as exc:
+        print(f"surrogate-hop {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except (FileNotFoundError, PermissionError, IsADirectoryError) as exc:
+        print(f"surrogate-hop {args.command}: error: {exc.strerror or exc}: "
+              f"{exc.filename or ''}".rstrip(": "), file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"surrogate-hop {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,827 @@
+"""Sequential quadratic programming on OSQP, for the receding-horizon planner.
+
+The planner solves the same small nonlinear program hundreds of times a
+second, each time from the previous solution.  This module is a lean SQP
+method for that use: a dense quasi-Newton Hessian (n is 10 to 110), one OSQP
+instance per problem whose sparsity never changes, and an l1 merit line
+search.
+
+Problem
+-------
+.. math::
+
+    \\min_x f(x) \\quad\\text{s.t.}\\quad c_l \\le c(x) \\le c_u,
+    \\qquad x_l \\le x \\le x_u
+
+Equality rows have ``cl == cu``; any bound may be infinite.  The problem
+object (see :class:`SQPProblem`) returns ``f``, its gradient, ``c`` and the
+values of the constraint Jacobian ``J`` on a sparsity pattern fixed for the
+life of the problem, all from one ``evaluate(x)`` call.
+
+Multipliers follow OSQP's sign convention.  The Lagrangian is
+``L = f + y_c' c(x) + y_x' x``; a positive multiplier means the upper bound of
+its row is active, a negative one the lower bound, and an equality row's
+multiplier has either sign.  ``y`` stacks ``y_c`` (m rows) over ``y_x``
+(n rows, one per variable bound), exactly as OSQP orders its rows.
+
+QP subproblem
+-------------
+At the iterate ``x`` with ``g = grad f(x)``, ``c = c(x)``, ``J = J(x)`` the
+step ``p`` solves
+
+.. math::
+
+    \\min_p \\tfrac12 p' B p + g' p \\quad\\text{s.t.}\\quad
+    c_l - c \\le J p \\le c_u - c, \\qquad x_l - x \\le p \\le x_u - x,
+
+and the QP multipliers are the new multiplier estimates (OSQP rows
+``A = [J; I]``, so the QP dual is ``(y_c, y_x)`` directly).
+
+The OSQP problem is set up once, in the constructor, with a fixed pattern:
+``P`` is the full upper triangle of the dense ``n x n`` matrix (every entry is
+structural even when its value is zero) and ``A`` is the Jacobian pattern
+stacked on the identity.  Index arrays computed once map the dense ``B`` and
+the Jacobian values to the CSC ``.data`` order, so an iteration only fills
+preallocated arrays and calls ``update(Px=, Ax=, q=, l=, u=)`` -- no sparse
+matrix is built in the loop (``scipy.sparse.triu`` of a dense array would
+drop entries that happen to be zero and change the pattern).  The sizes of
+the data arrays are asserted at every update.  OSQP recomputes its Ruiz
+scaling on every matrix update, so the placeholder values used at setup do
+not matter.  The QP is warm-started from the part of the previous step not
+yet taken, ``(1 - alpha) p``, and the previous QP multipliers.
+
+OSQP outcomes are handled as follows:
+
+* solved, solved-inaccurate, iteration or time limit: the step is used if it
+  is finite; the line search is the judge of its quality.
+* primal infeasible (the linearised constraints are inconsistent): the
+  violated part of each constraint's linearisation is relaxed, i.e. the QP
+  asks to remove only a fraction ``theta`` of the current violation, for
+  ``theta`` in :data:`RELAXATION` ending with 0 (then ``p = 0`` is feasible).
+  If even that fails, or the relaxed step cannot lower the merit at an
+  infeasible point (after the retries below), the status is ``"infeasible"``:
+  the point is (locally) a stationary point of the constraint violation.
+* dual infeasible, non-convex or any other failure: ``B`` is replaced by a
+  multiple of the identity (a steepest-descent-like step, see
+  :data:`REGULARISATION_BOOST`) and the QP is solved again; after
+  :data:`MAX_RECOVERY` such attempts the status is ``"qp_failed"``.
+
+Hessian model
+-------------
+``B`` is a dense BFGS approximation of the Hessian of the Lagrangian, with
+Powell's damping: with ``s = x+ - x`` and ``d = grad_x L(x+, y+) -
+grad_x L(x, y+)`` (the bound rows are linear and cancel), if
+``s'd < 0.2 s'Bs`` then ``d`` is replaced by ``r = t d + (1 - t) B s`` with
+``t = 0.8 s'Bs / (s'Bs - s'd)``, which makes ``s'r = 0.2 s'Bs > 0`` and keeps
+``B`` positive definite.  The initial ``B`` is the diagonal ``hessian0`` if
+given, else the identity rescaled at the first update by ``d'd / s'd``
+(Shanno-Phua), which gives it the curvature's units.  ``B`` is kept between
+calls to :meth:`SQPSolver.solve` (``keep_hessian=True``) because consecutive
+planner problems are close; :meth:`SQPSolver.reset_hessian` starts afresh.
+
+Globalisation
+-------------
+The merit function is the exact l1 penalty
+``phi(x) = f(x) + mu * sum_i viol_i(c(x))`` with
+``viol_i = max(0, cl_i - c_i, c_i - cu_i)``.  The variable bounds are not
+penalised: iterates always satisfy them, because the QP step does and trial
+points are clipped to the box.  ``mu`` starts at 0 in each solve; after each QP
+it is set to ``max(mu_needed, (mu + mu_needed) / 2)`` with
+``mu_needed = (1 + MERIT_MARGIN_REL) max|y_c| + MERIT_MARGIN_ABS``.  Being at
+least ``max|y_c|`` makes the QP step a descent direction of ``phi``; letting
+the excess decay (Powell's rule) keeps a penalty inflated by early multiplier
+estimates from rejecting full steps near the solution (Maratos effect).  The directional derivative used by the Armijo test is the change
+of the linear model of ``phi``,
+``D = g'p + mu (||viol(c + J p)||_1 - ||viol(c)||_1)``.  Backtracking starts
+at ``alpha = 1``, takes the minimiser of the quadratic interpolant of
+``phi(x + alpha p)`` safeguarded to ``[0.1, 0.5] alpha``, and stops after
+``max_line_search`` trials.  A failed line search triggers the same
+regularised retry as a failed QP, then the status ``"line_search_failed"``.
+A step with ``D >= 0`` (possible only through QP inexactness or the
+``theta = 0`` relaxation) is not searched but counts as a failed search, since
+accepting tiny steps within rounding noise would stall the method.
+No second-order correction is made.
+
+Convergence
+-----------
+A pair ``(x, y)`` is accepted (status ``"converged"``) when all of:
+
+* primal feasibility: every constraint row is violated by at most
+  ``tol_feas * (1 + |b|)``, ``b`` the violated bound (bounds on ``x`` hold
+  exactly by construction);
+* stationarity: ``||g + J' y_c + y_x||_inf <= tol_opt``;
+* complementarity and multiplier signs:
+  ``max_i min(|y_i|, slack of the bound y_i points to) <= tol_opt``.
+
+The test is applied at the start point (with ``y0``, or zeros), after each QP
+at the current point with the new QP multipliers, and after each accepted
+step at the new point.  A QP step with ``||p||_inf <= tol_step`` also ends the
+solve: ``"converged"`` if the point is feasible, ``"infeasible"`` if not
+(a stationary point of the infeasibility).  Otherwise the solve stops with
+``"max_iter"`` after ``max_iter`` SQP iterations.
+
+Counting
+--------
+``iterations`` is the number of SQP iterations (each builds one QP model; a
+recovery re-solve counts in ``qp_iterations`` but not as a new iteration),
+``qp_iterations`` the total of OSQP's ADMM iterations and ``evaluations`` the
+exact number of ``problem.evaluate`` calls (one at the start point plus one
+per line-search trial; the accepted trial's derivatives are reused).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import osqp
+from scipy import sparse
+
+from ..errors import SurrogateHopError
+
+# --- OSQP -------------------------------------------------------------------
+# osqp >= 1.0 setting names (0.6 called polishing "polish").  The SQP's
+# stationarity test can be no better than the QP's residuals, but polishing
+# (an active-set solve after ADMM) normally makes them ~1e-13, so the ADMM
+# tolerances are only the fallback accuracy: 1e-7 cost 2-5x more ADMM
+# iterations near convergence than 1e-6 without saving an SQP iteration on
+# the test problems.  Checking termination every 5 ADMM iterations (default
+# 25) pays off because warm-started QPs often finish in a few dozen.
+# Note: osqp 1.x prints "Polishing not needed - no active set ..." even with
+# verbose off (osqp/osqp#785) when a QP has no active row; planner problems
+# have equality rows, which are always active.
+OSQP_DEFAULTS = {
+    "verbose": False,
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
+    "polishing": True,
+    "polish_refine_iter": 5,
+    "max_iter": 4000,          # bounded: a stuck QP must not stall the planner
+    "adaptive_rho": True,
+    "check_termination": 5,
+    "warm_starting": True,
+    "scaling": 10,
+}
+
+# OSQP statuses whose primal-dual pair is still a usable (maybe inexact) step.
+_QP_USABLE = frozenset(int(s) for s in (
+    osqp.SolverStatus.OSQP_SOLVED,
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+    osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
+))
+# OSQP statuses saying the linearised constraints are inconsistent.
+_QP_INFEASIBLE = frozenset(int(s) for s in (
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+))
+_QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
+
+# Bare ufunc reductions: ndarray.sum()/.max() add a Python-level wrapper that
+# costs more than the reduction itself at these sizes.
+_add_reduce = np.add.reduce
+_max_reduce = np.maximum.reduce
+
+# --- globalisation ----------------------------------------------------------
+ARMIJO_SLOPE = 1e-4        # fraction of the predicted merit decrease required
+BACKTRACK_MIN = 0.1        # never shrink alpha by more than 10x per trial
+BACKTRACK_MAX = 0.5        # ... nor by less than 2x, so the search terminates
+MAX_LINE_SEARCH = 20       # default trial cap: 0.5**20 ~ 1e-6 of the QP step
+MERIT_MARGIN_REL = 0.1     # mu exceeds max|y_c| by 10 % ...
+MERIT_MARGIN_ABS = 1e-4    # ... plus this, so D < 0 survives an inexact QP
+# Each iteration mu keeps this fraction of its excess over what the current
+# multipliers need (Powell 1978).  A penalty left inflated by early, poor
+# multiplier estimates makes the l1 merit reject full steps near the solution
+# (the Maratos effect) and the method crawl.
+MERIT_MU_RELAX = 0.5
+MERIT_ROUNDOFF = 1e2 * np.finfo(float).eps  # merit noise tolerated in Armijo
+
+# --- recovery ---------------------------------------------------------------
+# Fractions of the current constraint violation the relaxed QP asks to remove
+# when the linearisation is inconsistent; 0 keeps the linearised violation
+# constant, for which p = 0 is always feasible.
+RELAXATION = (1.0, 0.1, 0.01, 0.0)
+MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
+REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
+REGULARISATION_MIN = 1e-8   # floor of that multiple, keeps P positive definite
+
+# --- BFGS -------------------------------------------------------------------
+POWELL_DAMPING = 0.2        # s'r >= 0.2 s'Bs after damping (Powell 1978)
+SHANNO_SCALE_RANGE = (1e-6, 1e6)  # clamp of the first-update identity scale
+BFGS_MIN_STEP = 1e-300      # s's below this: the update is pure roundoff
+
+
+@runtime_checkable
+class SQPProblem(Protocol):
+    """What :class:`SQPSolver` needs from a problem (structural typing).
+
+    Any object with these attributes works; subclassing is not required.
+    The bounds are read again at every :meth:`SQPSolver.solve`, so a
+    receding-horizon loop may change them in place between solves; the sizes
+    and the Jacobian pattern are read once, by the solver's constructor.
+
+    Attributes
+    ----------
+    n : int
+        Number of variables.
+    m : int
+        Number of general constraints (rows of ``c``).
+    xl, xu : ndarray, shape (n,)
+        Variable bounds, ``xl <= xu``; entries may be ``-inf`` / ``inf``.
+    cl, cu : ndarray, shape (m,)
+        Constraint bounds, ``cl <= cu``; ``cl == cu`` for equality rows.
+    jac_rows, jac_cols : ndarray of int, shape (nnz,)
+        Row and column of each structurally nonzero entry of the constraint
+        Jacobian ``dc/dx``; no duplicates.  Fixed for the life of the problem.
+    """
+
+    n: int
+    m: int
+    xl: np.ndarray
+    xu: np.ndarray
+    cl: np.ndarray
+    cu: np.ndarray
+    jac_rows: np.ndarray
+    jac_cols: np.ndarray
+
+    def evaluate(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray,
+                                               np.ndarray]:
+        """Objective, its gradient, constraints and Jacobian values at ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+
+        Returns
+        -------
+        f : float
+        grad_f : ndarray, shape (n,)
+        c : ndarray, shape (m,)
+        jac_data : ndarray, shape (nnz,)
+            ``dc[jac_rows[k]] / dx[jac_cols[k]]``.  The solver copies all
+            outputs, so ``evaluate`` may reuse its output buffers.
+        """
+        ...
+
+
+@dataclass
+class SQPResult:
+    """Outcome of :meth:`SQPSolver.solve`.
+
+    Attributes
+    ----------
+    x : ndarray, shape (n,)
+        Final iterate (the best point accepted by the line search).
+    y : ndarray, shape (m + n,)
+        Multipliers in OSQP's convention: ``y[:m]`` for the constraint rows
+        (``y_c``), ``y[m:]`` for the variable bounds (``y_x``); positive means
+        the upper bound is active.  Stationarity reads
+        ``grad f + J' y_c + y_x = 0``.  Pass it back as ``y0`` to warm-start.
+    f : float
+        Objective at ``x``.
+    success : bool
+        ``status == "converged"``.
+    status : str
+        ``"converged"``, ``"max_iter"``, ``"line_search_failed"``,
+        ``"qp_failed"`` or ``"infeasible"`` (see the module docstring).
+    iterations : int
+        SQP iterations (QP models built).
+    qp_iterations : int
+        Total OSQP (ADMM) iterations, recovery re-solves included.
+    evaluations : int
+        Calls of ``problem.evaluate``.
+    max_violation : float
+        Largest absolute violation of a constraint or variable bound at ``x``.
+    kkt : float
+        Stationarity ``||grad f + J' y_c + y_x||_inf`` at ``(x, y)``.
+    complementarity : float
+        ``max_i min(|y_i|, slack)`` at ``(x, y)``; 0 for an exact KKT point.
+    time_s : float
+        Wall-clock time of the solve, seconds.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    f: float
+    success: bool
+    status: str
+    iterations: int
+    qp_iterations: int
+    evaluations: int
+    max_violation: float
+    kkt: float
+    complementarity: float
+    time_s: float
+
+    @property
+    def y_c(self) -> np.ndarray:
+        """Constraint multipliers, ``y[:m]``."""
+        return self.y[: self.y.size - self.x.size]
+
+    @property
+    def y_x(self) -> np.ndarray:
+        """Variable-bound multipliers, ``y[m:]``."""
+        return self.y[self.y.size - self.x.size:]
+
+
+class SQPSolver:
+    """Warm-startable SQP solver for one :class:`SQPProblem` instance.
+
+    Parameters
+    ----------
+    problem : SQPProblem
+        The nonlinear program; its sizes and Jacobian pattern are frozen here.
+    max_iter : int, optional
+        Maximum SQP iterations per solve.
+    tol_opt : float, optional
+        Stationarity and complementarity tolerance (absolute).
+    tol_feas : float, optional
+        Constraint violation tolerance, relative to ``1 + |bound|``.
+    tol_step : float, optional
+        A QP step with ``||p||_inf`` below this ends the solve.
+    osqp_settings : dict, optional
+        Overrides of :data:`OSQP_DEFAULTS` (osqp 1.x names).
+    hessian0 : array_like, shape (n,), optional
+        Positive diagonal of the initial Hessian model; default identity,
+        rescaled at the first BFGS update.
+    keep_hessian : bool, optional
+        Keep the BFGS matrix from one solve to the next (default ``True``).
+    max_line_search : int, optional
+        Cap on merit evaluations per line search.
+
+    Attributes
+    ----------
+    qp : osqp.OSQP
+        The OSQP instance, set up once; exposed for inspection only.
+    P_nnz, A_nnz : int
+        Fixed number of stored entries of the QP matrices ``P`` and ``A``.
+    """
+
+    def __init__(self, problem, *, max_iter=50, tol_opt=1e-6, tol_feas=1e-8,
+                 tol_step=1e-10, osqp_settings=None, hessian0=None,
+                 keep_hessian=True, max_line_search=MAX_LINE_SEARCH):
+        n, m = int(problem.n), int(problem.m)
+        if n < 1 or m < 0:
+            raise SurrogateHopError(
+                f"SQP problem needs n >= 1 variables and m >= 0 constraints, "
+                f"got n={n}, m={m}")
+        for name, value in (("max_iter", max_iter),
+                            ("max_line_search", max_line_search)):
+            if int(value) < 1:
+                raise SurrogateHopError(f"{name} must be at least 1, got {value}")
+        for name, value in (("tol_opt", tol_opt), ("tol_feas", tol_feas),
+                            ("tol_step", tol_step)):
+            if not value >= 0:
+                raise SurrogateHopError(f"{name} must be >= 0, got {value}")
+        self.problem = problem
+        self.n, self.m = n, m
+        self.max_iter = int(max_iter)
+        self.tol_opt = float(tol_opt)
+        self.tol_feas = float(tol_feas)
+        self.tol_step = float(tol_step)
+        self.keep_hessian = bool(keep_hessian)
+        self.max_line_search = int(max_line_search)
+
+        rows = np.asarray(problem.jac_rows)
+        cols = np.asarray(problem.jac_cols)
+        if (rows.ndim != 1 or rows.shape != cols.shape
+                or (rows.size and not (np.issubdtype(rows.dtype, np.integer)
+                                       and np.issubdtype(cols.dtype, np.integer)))):
+            raise SurrogateHopError(
+                "jac_rows and jac_cols must be 1-D integer arrays of equal "
+                f"length, got shapes {rows.shape} and {cols.shape}")
+        rows = rows.astype(np.int64)
+        cols = cols.astype(np.int64)
+        if rows.size and (rows.min() < 0 or rows.max() >= m
+                          or cols.min() < 0 or cols.max() >= n):
+            raise SurrogateHopError(
+                f"Jacobian pattern entry out of range for m={m}, n={n}")
+        if np.unique(rows * n + cols).size != rows.size:
+            raise SurrogateHopError(
+                "Jacobian pattern has duplicate (row, col) entries; list each "
+                "entry once")
+        self._jac_rows, self._jac_cols = rows, cols
+        self.jac_nnz = rows.size
+
+        if hessian0 is None:
+            self._hessian0 = None
+        else:
+            h0 = np.asarray(hessian0, dtype=float)
+            if h0.shape != (n,) or not np.all(np.isfinite(h0)) or np.any(h0 <= 0):
+                raise SurrogateHopError(
+                    f"hessian0 must be {n} positive finite numbers (the "
+                    "diagonal of the initial Hessian model)")
+            self._hessian0 = h0.copy()
+        self._B = np.empty((n, n))
+        self.reset_hessian()
+
+        self._build_qp(osqp_settings)
+        # Multipliers of the last QP, the default dual warm start of a solve.
+        self._y_last = np.zeros(m + n)
+        self._z = np.empty(m + n)   # scratch: (c, x) stacked like OSQP's rows
+
+    # -- set-up --------------------------------------------------------------
+    def _build_qp(self, osqp_settings):
+        """Set up OSQP once, with the fixed patterns and index maps."""
+        n, m = self.n, self.m
+        # Upper triangle in CSC order: column j holds rows 0..j.  tril_indices
+        # lists (i, j <= i) row by row, which transposed is exactly that.
+        ptri_cols, ptri_rows = np.tril_indices(n)
+        self._P_flat = ptri_rows * n + ptri_cols   # into B.ravel() (C order)
+        self.P_nnz = ptri_rows.size
+        p_indptr = np.concatenate(([0], np.cumsum(np.arange(1, n + 1))))
+        # Placeholder values: all ones plus n on the diagonal is positive
+        # definite, and nonzero so no entry can be mistaken for absent.
+        p_data = np.ones(self.P_nnz)
+        p_data[p_indptr[1:] - 1] += n
+        P = sparse.csc_matrix((p_data, ptri_rows.astype(np.int64), p_indptr),
+                              shape=(n, n))
+
+        a_rows = np.concatenate((self._jac_rows, m + np.arange(n)))
+        a_cols = np.concatenate((self._jac_cols, np.arange(n)))
+        order = np.lexsort((a_rows, a_cols))       # CSC: by column, then row
+        position = np.empty_like(order)
+        position[order] = np.arange(order.size)
+        self._jac_pos = position[: self.jac_nnz]    # Jacobian value k -> Ax slot
+        self.A_nnz = order.size
+        a_indptr = np.concatenate(([0], np.cumsum(np.bincount(a_cols,
+                                                              minlength=n))))
+        A = sparse.csc_matrix((np.ones(self.A_nnz), a_rows[order], a_indptr),
+                              shape=(m + n, n))
+        assert P.nnz == self.P_nnz and A.nnz == self.A_nnz
+
+        # Preallocated QP data; the identity rows of A never change.
+        self._Px = np.ascontiguousarray(p_data)
+        self._Ax = np.ones(self.A_nnz)
+        self._q = np.zeros(n)
+        self._l = np.full(m + n, -np.inf)
+        self._u = np.full(m + n, np.inf)
+
+        settings = dict(OSQP_DEFAULTS)
+        if osqp_settings:
+            settings.update(osqp_settings)
+        self.osqp_settings = settings
+        self.qp = osqp.OSQP()
+        try:
+            self.qp.setup(P, self._q, A, np.full(m + n, -1.0),
+                          np.full(m + n, 1.0), **settings)
+        except ValueError as err:
+            raise SurrogateHopError(
+                f"bad osqp_settings ({err}); use osqp 1.x setting names, "
+                "e.g. 'polishing', 'warm_starting'") from err
+
+    def reset_hessian(self):
+        """Restart the quasi-Newton model from ``diag(hessian0)`` or ``I``."""
+        self._B[...] = 0.0
+        diag = 1.0 if self._hessian0 is None else self._hessian0
+        np.fill_diagonal(self._B, diag)
+        # The identity gets rescaled at the first update; a user diagonal not.
+        self._fresh = self._hessian0 is None
+
+    @property
+    def hessian(self) -> np.ndarray:
+        """A copy of the current BFGS matrix ``B``, shape (n, n)."""
+        return self._B.copy()
+
+    # -- evaluation and measures --------------------------------------------
+    def _evaluate(self, x, at_start=False):
+        """Call ``problem.evaluate``; copies, checks shapes, None if not finite."""
+        self._n_eval += 1
+        f, g, c, jd = self.problem.evaluate(x)
+        f = float(f)
+        g = np.array(g, dtype=float)
+        c = np.array(c, dtype=float)
+        jd = np.array(jd, dtype=float)
+        if (g.shape != (self.n,) or c.shape != (self.m,)
+                or jd.shape != (self.jac_nnz,)):
+            raise SurrogateHopError(
+                f"evaluate() returned grad_f {g.shape}, c {c.shape}, jac_data "
+                f"{jd.shape}; expected ({self.n},), ({self.m},), "
+                f"({self.jac_nnz},)")
+        # Sums of squares are finite iff every entry is, barring entries
+        # beyond 1e154, which are as unusable as NaN.  Dots are the cheapest
+        # reductions numpy offers (no Python-level wrapper).
+        if not math.isfinite(f + float(g @ g) + float(c @ c) + float(jd @ jd)):
+            if at_start:
+                raise SurrogateHopError(
+                    "evaluate() returned non-finite values at the start point; "
+                    "start from a point where the model is defined")
+            return None
+        return f, g, c, jd
+
+    def _jt(self, jd, v):
+        """``J' v`` from the Jacobian values, shape (n,)."""
+        return np.bincount(self._jac_cols, weights=jd * v[self._jac_rows],
+                           minlength=self.n)
+
+    def _jp(self, jd, p):
+        """``J p`` from the Jacobian values, shape (m,)."""
+        return np.bincount(self._jac_rows, weights=jd * p[self._jac_cols],
+                           minlength=self.m)
+
+    def _violation_l1(self, c):
+        """``sum_i max(0, cl_i - c_i, c_i - cu_i)``."""
+        v = np.maximum(self._cl - c, c - self._cu)
+        return float(_add_reduce(np.maximum(v, 0.0, out=v)))
+
+    def _feasibility(self, c):
+        """Largest constraint violation relative to ``1 + |bound|``."""
+        if self.m == 0:
+            return 0.0
+        v = np.maximum((self._cl - c) * self._cl_iscale,
+                       (c - self._cu) * self._cu_iscale)
+        return max(float(_max_reduce(v)), 0.0)
+
+    def _complementarity(self, x, c, y):
+        """``max_i min(|y_i|, slack on the side y_i points to)``, rows then bounds.
+
+        Zero iff complementary; a multiplier pointing at an infinite bound
+        counts in full (wrong sign for that row).
+        """
+        z = self._z
+        z[: self.m] = c
+        z[self.m:] = x
+        up = np.minimum(np.maximum(y, 0.0), self._hi - z)
+        down = np.minimum(np.maximum(-y, 0.0), z - self._lo)
+        return max(float(_max_reduce(np.maximum(up, down, out=up))), 0.0)
+
+    def _kkt_test(self, x, c, grad_lag, y):
+        """Convergence test at ``(x, y)``; cheapest measure first."""
+        return (float(_max_reduce(np.abs(grad_lag))) <= self.tol_opt
+                and self._feasibility(c) <= self.tol_feas
+                and self._complementarity(x, c, y) <= self.tol_opt)
+
+    # -- QP ------------------------------------------------------------------
+    def _solve_qp(self, g, c, jd, x, theta, matrices, p_ws, y_ws):
+        """Load the QP at ``x`` into OSQP, solve it; (code, p, y)."""
+        m = self.m
+        l, u = self._l, self._u
+        if matrices:
+            np.take(self._B, self._P_flat, out=self._Px)
+            self._Ax[self._jac_pos] = jd
+        np.copyto(self._q, g)
+        lc, uc = l[:m], u[:m]
+        np.subtract(self._cl, c, out=lc)
+        np.subtract(self._cu, c, out=uc)
+        np.subtract(self._xl, x, out=l[m:])
+        np.subtract(self._xu, x, out=u[m:])
+        if theta < 1.0:
+            # Ask to remove only the fraction theta of each violation.
+            lc[lc > 0.0] *= theta
+            uc[uc < 0.0] *= theta
+        # The pattern is frozen at setup: the data arrays must match it.
+        assert self._Px.size == self.P_nnz and self._Ax.size == self.A_nnz
+        if matrices:
+            self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=l, u=u)
+        else:
+            self.qp.update(q=self._q, l=l, u=u)
+        self.qp.warm_start(x=p_ws, y=y_ws)
+        res = self.qp.solve(raise_error=False)
+        info = res.info
+        self._n_qp_iter += int(info.iter)
+        status = int(info.status_val)
+        if status in _QP_INFEASIBLE:
+            return _QP_PRIMAL_INFEASIBLE, None, None
+        if status in _QP_USABLE:
+            p = np.array(res.x)
+            y = np.array(res.y)
+            if np.isfinite(p.sum() + y.sum()):
+                return _QP_OK, p, y
+        return _QP_FAILED, None, None
+
+    def _regularise(self, level):
+        """Replace B by a growing multiple of I: a steepest-descent-like step."""
+        sigma = max(float(np.max(np.diag(self._B))), REGULARISATION_MIN)
+        sigma *= REGULARISATION_BOOST ** (level - 1)
+        self._B[...] = 0.0
+        np.fill_diagonal(self._B, sigma)
+        self._fresh = False
+
+    # -- line search and BFGS ------------------------------------------------
+    def _line_search(self, x, p, phi0, slope, mu):
+        """Backtracking Armijo search on the l1 merit.
+
+        Returns ``(alpha, x_trial, evaluate_output, l1_violation)`` or None.
+        """
+        xl, xu = self._xl, self._xu
+        alpha = 1.0
+        decrease = ARMIJO_SLOPE * min(slope, 0.0)
+        noise = MERIT_ROUNDOFF * (1.0 + abs(phi0))
+        for _ in range(self.max_line_search):
+            xt = x + alpha * p
+            # The QP meets the bounds only to its tolerance; clip (min/max
+            # with out= is several times cheaper than np.clip here).
+            np.minimum(np.maximum(xt, xl, out=xt), xu, out=xt)
+            out = self._evaluate(xt)
+            if out is None:                # left the model's domain: shrink hard
+                alpha *= BACKTRACK_MIN
+                continue
+            viol = self._violation_l1(out[2])
+            phit = out[0] + mu * viol
+            if phit <= phi0 + alpha * decrease + noise:
+                return alpha, xt, out, viol
+            # Minimiser of the quadratic through phi0, slope and phit.
+            curvature = phit - phi0 - alpha * slope
+            if slope < 0.0 and curvature > 0.0:
+                trial = -slope * alpha * alpha / (2.0 * curvature)
+            else:
+                trial = BACKTRACK_MAX * alpha
+            alpha = min(max(trial, BACKTRACK_MIN * alpha), BACKTRACK_MAX * alpha)
+        return None
+
+    def _bfgs_update(self, s, d):
+        """Damped BFGS update of B with step ``s`` and gradient change ``d``."""
+        if s @ s <= BFGS_MIN_STEP:
+            return
+        B = self._B
+        Bs = B @ s
+        sBs = float(s @ Bs)
+        sd = float(s @ d)
+        if self._fresh:
+            self._fresh = False
+            if sd > 0.0:
+                scale = min(max(float(d @ d) / sd, SHANNO_SCALE_RANGE[0]),
+                            SHANNO_SCALE_RANGE[1])
+                B *= scale
+                Bs *= scale
+                sBs *= scale
+        if not sBs > 0.0:
+            return
+        if sd < POWELL_DAMPING * sBs:
+            t = (1.0 - POWELL_DAMPING) * sBs / (sBs - sd)
+            r = t * d + (1.0 - t) * Bs
+        else:
+            r = d.copy()
+        sr = float(s @ r)
+        if not sr > 0.0:
+            return
+        # outer(v, v) is exactly symmetric in floating point, so B stays so.
+        r *= 1.0 / math.sqrt(sr)
+        Bs *= 1.0 / math.sqrt(sBs)
+        B += np.outer(r, r)
+        B -= np.outer(Bs, Bs)
+
+    # -- driver --------------------------------------------------------------
+    def _read_bounds(self):
+        n, m = self.n, self.m
+        pr = self.problem
+        xl = np.array(pr.xl, dtype=float).reshape(-1)
+        xu = np.array(pr.xu, dtype=float).reshape(-1)
+        cl = np.array(pr.cl, dtype=float).reshape(-1)
+        cu = np.array(pr.cu, dtype=float).reshape(-1)
+        if xl.size != n or xu.size != n or cl.size != m or cu.size != m:
+            raise SurrogateHopError(
+                f"bounds have sizes xl {xl.size}, xu {xu.size}, cl {cl.size}, "
+                f"cu {cu.size}; expected n={n} and m={m}")
+        if np.any(np.isnan(xl)) or np.any(np.isnan(xu)) or np.any(xl > xu):
+            raise SurrogateHopError("variable bounds need xl <= xu (no NaN)")
+        if np.any(np.isnan(cl)) or np.any(np.isnan(cu)) or np.any(cl > cu):
+            raise SurrogateHopError("constraint bounds need cl <= cu (no NaN)")
+        self._xl, self._xu, self._cl, self._cu = xl, xu, cl, cu
+        self._cl_iscale = 1.0 / (1.0 + np.abs(np.where(np.isfinite(cl), cl, 0.0)))
+        self._cu_iscale = 1.0 / (1.0 + np.abs(np.where(np.isfinite(cu), cu, 0.0)))
+        # Rows then bounds, in OSQP's order, for the complementarity measure.
+        self._lo = np.concatenate((cl, xl))
+        self._hi = np.concatenate((cu, xu))
+
+    def solve(self, x0, y0=None) -> SQPResult:
+        """Solve the problem from ``x0``, reusing the OSQP instance and ``B``.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            Start point; clipped to the variable bounds.
+        y0 : array_like, shape (m + n,), optional
+            Start multipliers (``SQPResult.y`` of a previous solve).  Used for
+            the convergence test at ``x0`` and as the first QP's dual warm
+            start; without it that test uses zeros and the QP starts from the
+            last solve's multipliers.
+
+        Returns
+        -------
+        SQPResult
+        """
+        t_start = time.perf_counter()
+        n, m = self.n, self.m
+        self._read_bounds()
+        x = np.array(x0, dtype=float).reshape(-1)
+        if x.size != n or not np.all(np.isfinite(x)):
+            raise SurrogateHopError(f"x0 must be {n} finite numbers")
+        np.clip(x, self._xl, self._xu, out=x)
+        if y0 is None:
+            y = np.zeros(m + n)
+            y_ws = self._y_last
+        else:
+            y = np.array(y0, dtype=float).reshape(-1)
+            if y.size != m + n or not np.all(np.isfinite(y)):
+                raise SurrogateHopError(
+                    f"y0 must be m + n = {m + n} finite multipliers "
+                    "(constraint rows, then variable bounds)")
+            y_ws = y
+        if not self.keep_hessian:
+            self.reset_hessian()
+        self._n_eval = 0
+        self._n_qp_iter = 0
+
+        f, g, c, jd = self._evaluate(x, at_start=True)
+        viol = self._violation_l1(c)
+        converged = self._kkt_test(x, c, g + self._jt(jd, y[:m]) + y[m:], y)
+        status = "converged" if converged else None
+        p_ws = np.zeros(n)
+        mu = 0.0
+        iterations = 0
+        tol_step = self.tol_step
+        while status is None:
+            if iterations == self.max_iter:
+                status = "max_iter"
+                break
+            iterations += 1
+            relax = 0
+            recoveries = 0
+            matrices = True
+            step = None
+            while step is None and status is None:
+                code, p, yq = self._solve_qp(g, c, jd, x, RELAXATION[relax],
+                                             matrices, p_ws, y_ws)
+                if code == _QP_PRIMAL_INFEASIBLE:
+                    relax += 1
+                    matrices = False
+                    if relax == len(RELAXATION):
+                        status = "infeasible"
+                    continue
+                if code == _QP_FAILED:
+                    if recoveries == MAX_RECOVERY:
+                        status = "qp_failed"
+                    else:
+                        recoveries += 1
+                        self._regularise(recoveries)
+                        matrices = True
+                    continue
+                self._y_last = y_ws = yq
+                yq_c = yq[:m]
+                # KKT test at the current point with the new multipliers.
+                jty = self._jt(jd, yq_c)
+                if self._kkt_test(x, c, g + jty + yq[m:], yq):
+                    y = yq
+                    status = "converged"
+                    break
+                if float(_max_reduce(np.abs(p))) <= tol_step:
+                    y = yq
+                    status = ("converged" if self._feasibility(c) <= self.tol_feas
+                              else "infeasible")
+                    break
+                mu_needed = ((1.0 + MERIT_MARGIN_REL)
+                             * (float(_max_reduce(np.abs(yq_c))) if m else 0.0)
+                             + MERIT_MARGIN_ABS)
+                mu = max(mu_needed, MERIT_MU_RELAX * mu
+                         + (1.0 - MERIT_MU_RELAX) * mu_needed)
+                slope = float(g @ p) + mu * (
+                    self._violation_l1(c + self._jp(jd, p)) - viol)
+                # A step that the linear model says cannot lower the merit is
+                # not searched: tiny accepted steps would stall the method.
+                step = (self._line_search(x, p, f + mu * viol, slope, mu)
+                        if slope < 0.0 else None)
+                if step is None:
+                    if recoveries == MAX_RECOVERY:
+                        # No progress from a relaxed QP at an infeasible point:
+                        # the violation is (locally) stationary.
+                        infeasible = (relax > 0 and
+                                      self._feasibility(c) > self.tol_feas)
+                        status = ("infeasible" if infeasible
+                                  else "line_search_failed")
+                    else:
+                        recoveries += 1
+                        self._regularise(recoveries)
+                        matrices = True
+            if status is not None:
+                break
+
+            alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
+            y = yq
+            jty_new = self._jt(jd_new, yq_c)
+            grad_lag_new = g_new + jty_new
+            self._bfgs_update(x_new - x, grad_lag_new - (g + jty))
+            x, f, g, c, jd = x_new, f_new, g_new, c_new, jd_new
+            # The linear model says (1 - alpha) p of this step remains.
+            p_ws = (1.0 - alpha) * p
+            grad_lag_new += yq[m:]
+            if self._kkt_test(x, c, grad_lag_new, y):
+                status = "converged"
+
+        # Final measures at the returned pair (they may predate the last QP).
+        stat = float(_max_reduce(np.abs(g + self._jt(jd, y[:m]) + y[m:])))
+        comp = self._complementarity(x, c, y)
+        z = self._z
+        z[:m] = c
+        z[m:] = x
+        max_violation = max(float(_max_reduce(np.maximum(self._lo - z,
+                                                          z - self._hi))), 0.0)
+        return SQPResult(
+            x=x.copy(), y=np.array(y, dtype=float), f=float(f),
+            success=status == "converged", status=status,
+            iterations=iterations, qp_iterations=self._n_qp_iter,
+            evaluations=self._n_eval, max_violation=max_violation,
+            kkt=stat, complementarity=comp,
+            time_s=time.perf_counter() - t_start)

@@ -1,0 +1,391 @@
+"""Tests of the SQP-on-OSQP solver against independent references.
+
+References: the KKT linear system of an equality-constrained QP (numpy),
+the published optimum of Hock-Schittkowski 71 and scipy's SLSQP.  Budgets are
+iteration and evaluation counts, never wall-clock times.
+"""
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from surrogate_hop.errors import SurrogateHopError
+from surrogate_hop.planner import sqp
+from surrogate_hop.planner.sqp import SQPResult, SQPSolver
+
+
+# --- test problems ------------------------------------------------------------
+class DenseProblem:
+    """Problem with a dense Jacobian pattern, from plain callables.
+
+    Counts its own ``evaluate`` calls, independently of the solver.
+    """
+
+    def __init__(self, n, m, fun, xl=None, xu=None, cl=None, cu=None):
+        self.n, self.m = n, m
+        self._fun = fun
+        self.xl = np.full(n, -np.inf) if xl is None else np.asarray(xl, float)
+        self.xu = np.full(n, np.inf) if xu is None else np.asarray(xu, float)
+        self.cl = np.full(m, -np.inf) if cl is None else np.asarray(cl, float)
+        self.cu = np.full(m, np.inf) if cu is None else np.asarray(cu, float)
+        rows, cols = np.indices((m, n))
+        self.jac_rows, self.jac_cols = rows.ravel(), cols.ravel()
+        self.calls = 0
+
+    def evaluate(self, x):
+        self.calls += 1
+        f, g, c, jac = self._fun(np.asarray(x, float))
+        return f, g, c, np.asarray(jac, float).ravel()
+
+
+def hs071_fun(x):
+    """Hock-Schittkowski problem 71 (the IPOPT tutorial problem)."""
+    s = x[0] + x[1] + x[2]
+    f = x[0] * x[3] * s + x[2]
+    g = np.array([x[3] * (s + x[0]), x[0] * x[3], x[0] * x[3] + 1.0, x[0] * s])
+    c = np.array([x[0] * x[1] * x[2] * x[3], x @ x])
+    jac = np.array([[x[1] * x[2] * x[3], x[0] * x[2] * x[3],
+                     x[0] * x[1] * x[3], x[0] * x[1] * x[2]],
+                    2.0 * x])
+    return f, g, c, jac
+
+
+HS071_X = np.array([1.0, 4.74299963, 3.82114998, 1.37940829])
+HS071_F = 17.0140173
+HS071_START = np.array([1.0, 5.0, 5.0, 1.0])
+
+
+def hs071(xl0=1.0):
+    return DenseProblem(4, 2, hs071_fun, xl=[xl0, 1, 1, 1], xu=[5, 5, 5, 5],
+                        cl=[25.0, 40.0], cu=[np.inf, 40.0])
+
+
+def rosenbrock_fun(x):
+    """Rosenbrock valley with the disc constraint x0^2 + x1^2 <= 1.5."""
+    f = 100.0 * (x[1] - x[0] ** 2) ** 2 + (1.0 - x[0]) ** 2
+    g = np.array([-400.0 * x[0] * (x[1] - x[0] ** 2) - 2.0 * (1.0 - x[0]),
+                  200.0 * (x[1] - x[0] ** 2)])
+    return f, g, np.array([x @ x]), 2.0 * x[None, :]
+
+
+def rosenbrock_disc():
+    return DenseProblem(2, 1, rosenbrock_fun, cu=[1.5])
+
+
+def slsqp_reference(fun, x0, problem):
+    """SLSQP solution of the same problem, tight tolerance."""
+    cons = []
+    for i in range(problem.m):
+        lo, hi = problem.cl[i], problem.cu[i]
+
+        def ci(x, i=i):
+            return fun(x)[2][i]
+
+        def ji(x, i=i):
+            return np.atleast_2d(fun(x)[3])[i]
+
+        if lo == hi:
+            cons.append({"type": "eq", "fun": lambda x, ci=ci, lo=lo: ci(x) - lo,
+                         "jac": ji})
+            continue
+        if np.isfinite(lo):
+            cons.append({"type": "ineq", "fun": lambda x, ci=ci, lo=lo: ci(x) - lo,
+                         "jac": ji})
+        if np.isfinite(hi):
+            cons.append({"type": "ineq", "fun": lambda x, ci=ci, hi=hi: hi - ci(x),
+                         "jac": lambda x, ji=ji: -ji(x)})
+    bounds = [(None if not np.isfinite(a) else a, None if not np.isfinite(b) else b)
+              for a, b in zip(problem.xl, problem.xu)]
+    res = minimize(lambda x: fun(x)[0], x0, jac=lambda x: fun(x)[1],
+                   method="SLSQP", bounds=bounds, constraints=cons,
+                   options={"ftol": 1e-10, "maxiter": 500})
+    assert res.success, res.message
+    return res.x
+
+
+def kkt_residual(problem, res):
+    """Independent stationarity check: grad f + J' y_c + y_x."""
+    _, g, _, jd = problem.evaluate(res.x)
+    problem.calls -= 1
+    jty = np.bincount(problem.jac_cols, weights=jd * res.y_c[problem.jac_rows],
+                      minlength=problem.n)
+    return np.max(np.abs(g + jty + res.y_x))
+
+
+# --- (1) equality-constrained convex QP vs. its KKT system ---------------------
+def test_equality_qp_matches_kkt_solve():
+    rng = np.random.default_rng(7)
+    n, m = 6, 3
+    M = rng.normal(size=(n, n))
+    Q = M @ M.T + np.eye(n)
+    q = rng.normal(size=n)
+    A = rng.normal(size=(m, n))
+    b = rng.normal(size=m)
+
+    def fun(x):
+        return 0.5 * x @ Q @ x + q @ x, Q @ x + q, A @ x, A
+
+    problem = DenseProblem(n, m, fun, cl=b, cu=b)
+    # KKT: [Q A'; A 0] [x; y] = [-q; b], y in the solver's sign convention.
+    K = np.block([[Q, A.T], [A, np.zeros((m, m))]])
+    sol = np.linalg.solve(K, np.concatenate([-q, b]))
+    x_ref, y_ref = sol[:n], sol[n:]
+
+    res = SQPSolver(problem).solve(np.zeros(n))
+    assert res.success and res.status == "converged"
+    np.testing.assert_allclose(res.x, x_ref, atol=1e-7)
+    np.testing.assert_allclose(res.y_c, y_ref, atol=1e-5)
+    np.testing.assert_allclose(res.y_x, 0.0, atol=1e-8)
+    assert res.max_violation < 1e-8
+    assert res.iterations <= 15
+
+
+# --- (2) nonlinear problems vs. known optimum and SLSQP ------------------------
+def test_hs071_known_optimum_and_slsqp():
+    problem = hs071()
+    res = SQPSolver(problem).solve(HS071_START)
+    assert res.success, res.status
+    assert abs(res.f - HS071_F) < 1e-6
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    x_slsqp = slsqp_reference(hs071_fun, HS071_START, problem)
+    np.testing.assert_allclose(res.x, x_slsqp, atol=1e-6)
+    assert res.max_violation < 1e-7
+    assert kkt_residual(problem, res) < 1e-6
+    # x0 = 1 is at its lower bound (negative bound multiplier), the product
+    # constraint at its lower bound (negative), the equality row active.
+    assert res.y_x[0] < -1e-3 and np.all(np.abs(res.y_x[1:]) < 1e-8)
+    assert res.y_c[0] < -1e-3 and abs(res.y_c[1]) > 1e-3
+    assert res.iterations <= 20
+
+
+def test_rosenbrock_disc_matches_slsqp():
+    problem = rosenbrock_disc()
+    x0 = np.array([-1.2, 1.0])
+    res = SQPSolver(problem).solve(x0)
+    assert res.success, res.status
+    x_ref = slsqp_reference(rosenbrock_fun, x0, problem)
+    np.testing.assert_allclose(res.x, x_ref, atol=1e-6)
+    assert abs(res.x @ res.x - 1.5) < 1e-8        # the disc is active
+    assert res.y_c[0] > 0                          # upper bound active
+    assert kkt_residual(problem, res) < 1e-6
+    assert res.iterations <= 50
+
+
+# --- (3) globalisation: far start -----------------------------------------------
+@pytest.mark.parametrize("x0", [[-8.0, 12.0], [10.0, -10.0]])
+def test_far_start_rosenbrock_reaches_optimum(x0):
+    problem = rosenbrock_disc()
+    x_ref = slsqp_reference(rosenbrock_fun, np.array([-1.2, 1.0]), problem)
+    res = SQPSolver(problem).solve(np.array(x0))
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, x_ref, atol=1e-6)
+    # The line search did work: more evaluations than full steps would need.
+    assert res.evaluations > res.iterations + 1
+
+
+@pytest.mark.parametrize("x0", [[5.0, 5.0, 5.0, 5.0], [1.0, 1.0, 1.0, 1.0]])
+def test_far_start_hs071_reaches_optimum(x0):
+    # Both starts are infeasible; from (5, 5, 5, 5) the first linearisation
+    # is even inconsistent, so the relaxed QP is exercised too.  (Starts such
+    # as (1, 5, 1, 5) lead to other local minima, correctly.)
+    problem = hs071()
+    res = SQPSolver(problem).solve(np.array(x0))
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    assert abs(res.f - HS071_F) < 1e-6
+
+
+# --- (4) warm start ---------------------------------------------------------------
+def test_warm_start_from_solution():
+    problem = hs071()
+    solver = SQPSolver(problem)
+    cold = solver.solve(HS071_START)
+    assert cold.success
+    again = solver.solve(cold.x, cold.y)
+    assert again.success and again.iterations <= 2
+    again_no_y = solver.solve(cold.x)
+    assert again_no_y.success and again_no_y.iterations <= 2
+    np.testing.assert_allclose(again_no_y.x, cold.x, atol=1e-7)
+
+
+def test_warm_start_after_bound_change_beats_cold():
+    problem = hs071()
+    solver = SQPSolver(problem)
+    first = solver.solve(HS071_START)
+    assert first.success
+    # Move the active bound x0 >= 1 a little, in place, as the planner does.
+    problem.xl[0] = 1.05
+    warm = solver.solve(first.x, first.y)
+    cold = SQPSolver(hs071(xl0=1.05)).solve(HS071_START)
+    assert warm.success and cold.success
+    np.testing.assert_allclose(warm.x, cold.x, atol=1e-6)
+    assert warm.x[0] == pytest.approx(1.05)
+    assert warm.iterations < cold.iterations
+
+
+def test_keep_hessian_false_resets():
+    problem = hs071()
+    solver = SQPSolver(problem, keep_hessian=False)
+    solver.solve(HS071_START)
+    assert np.any(solver.hessian != np.eye(4))
+    solver.reset_hessian()
+    np.testing.assert_array_equal(solver.hessian, np.eye(4))
+
+
+# --- (5) fixed sparsity ---------------------------------------------------------
+class SparseZeroJacobian:
+    """Jacobian entries that are exactly zero at the start point x = 0.
+
+    min (x0-1)^2 + (x1-2)^2 + (x2+1)^2
+    s.t. x0^2 + x1 + x2 = 1,  -2 <= x0 x1 <= 2,  x2 >= -0.5
+    """
+
+    n, m = 3, 2
+    xl = np.array([-np.inf, -np.inf, -0.5])
+    xu = np.full(3, np.inf)
+    cl = np.array([1.0, -2.0])
+    cu = np.array([1.0, 2.0])
+    jac_rows = np.array([0, 0, 0, 1, 1])
+    jac_cols = np.array([0, 1, 2, 0, 1])
+
+    def evaluate(self, x):
+        f = (x[0] - 1) ** 2 + (x[1] - 2) ** 2 + (x[2] + 1) ** 2
+        g = np.array([2 * (x[0] - 1), 2 * (x[1] - 2), 2 * (x[2] + 1)])
+        c = np.array([x[0] ** 2 + x[1] + x[2], x[0] * x[1]])
+        jd = np.array([2 * x[0], 1.0, 1.0, x[1], x[0]])
+        return f, g, c, jd
+
+
+def test_qp_pattern_fixed_with_zero_jacobian_entries():
+    problem = SparseZeroJacobian()
+    solver = SQPSolver(problem)
+    n, m = problem.n, problem.m
+    assert solver.P_nnz == n * (n + 1) // 2
+    assert solver.A_nnz == problem.jac_rows.size + n
+    seen = []
+    original_update = solver.qp.update
+
+    def recording_update(**kw):
+        if "Px" in kw:
+            seen.append((kw["Px"].copy(), kw["Ax"].copy()))
+        return original_update(**kw)
+
+    solver.qp.update = recording_update
+    res = solver.solve(np.zeros(3))
+    assert res.success, res.status
+    assert len(seen) == res.iterations
+    for Px, Ax in seen:
+        assert Px.size == solver.P_nnz and Ax.size == solver.A_nnz
+    # At x = 0 the Jacobian has exact zeros, and B = I has zero off-diagonals:
+    # they are still stored (structural), not dropped.
+    Px0, Ax0 = seen[0]
+    assert np.sum(Ax0 == 0.0) == 3 and np.sum(Px0 == 0.0) == 3
+    # The OSQP matrices themselves keep their stored size.
+    cache = solver.qp._derivative_cache
+    assert cache["P"].nnz == solver.P_nnz and cache["A"].nnz == solver.A_nnz
+    # Reference: SLSQP on the same problem.
+    cons = [{"type": "eq", "fun": lambda x: x[0] ** 2 + x[1] + x[2] - 1},
+            {"type": "ineq", "fun": lambda x: 2 - x[0] * x[1]},
+            {"type": "ineq", "fun": lambda x: x[0] * x[1] + 2}]
+    ref = minimize(lambda x: problem.evaluate(x)[0], np.array([0.1, 0.1, 0.1]),
+                   jac=lambda x: problem.evaluate(x)[1], method="SLSQP",
+                   bounds=[(None, None), (None, None), (-0.5, None)],
+                   constraints=cons, options={"ftol": 1e-10})
+    np.testing.assert_allclose(res.x, ref.x, atol=1e-6)
+
+
+# --- (6) counters -----------------------------------------------------------------
+def test_counters_are_exact():
+    problem = hs071()
+    solver = SQPSolver(problem)
+    qp_iters = []
+    original_solve = solver.qp.solve
+
+    def counting_solve(**kw):
+        out = original_solve(**kw)
+        qp_iters.append(out.info.iter)
+        return out
+
+    solver.qp.solve = counting_solve
+    res = solver.solve(HS071_START)
+    assert isinstance(res, SQPResult)
+    assert res.evaluations == problem.calls
+    assert res.qp_iterations == sum(qp_iters)
+    assert res.iterations == len(qp_iters)       # no recovery re-solves here
+    assert res.time_s > 0
+    assert res.y.shape == (problem.m + problem.n,)
+    assert res.kkt < 1e-6 and res.complementarity < 1e-6
+    # Second solve: counters restart.
+    problem.calls = 0
+    qp_iters.clear()
+    res2 = solver.solve(res.x + 0.01)
+    assert res2.evaluations == problem.calls
+    assert res2.qp_iterations == sum(qp_iters)
+    assert res2.iterations == len(qp_iters)
+
+
+def test_max_iter_status():
+    problem = rosenbrock_disc()
+    res = SQPSolver(problem, max_iter=2).solve(np.array([-8.0, 12.0]))
+    assert res.status == "max_iter" and not res.success
+    assert res.iterations == 2
+    assert res.evaluations == problem.calls
+
+
+def test_inconsistent_linearisation_is_relaxed():
+    # c = x0 x1 >= 1 has a zero gradient at the origin: the QP is infeasible
+    # there, and the relaxed QP (theta = 0) must move off the degenerate point.
+    def fun(x):
+        f = (x[0] - 2) ** 2 + (x[1] - 0.5) ** 2
+        g = np.array([2 * (x[0] - 2), 2 * (x[1] - 0.5)])
+        return f, g, np.array([x[0] * x[1]]), np.array([[x[1], x[0]]])
+
+    problem = DenseProblem(2, 1, fun, xl=[0, 0], xu=[5, 5], cl=[1.0])
+    res = SQPSolver(problem).solve(np.zeros(2))
+    assert res.success, res.status
+    ref = slsqp_reference(fun, np.array([1.0, 1.0]), problem)
+    np.testing.assert_allclose(res.x, ref, atol=1e-6)
+
+
+def test_user_errors_raise_package_error():
+    problem = hs071()
+    problem.jac_rows = np.array([0, 0])
+    problem.jac_cols = np.array([1, 1])
+    with pytest.raises(SurrogateHopError, match="duplicate"):
+        SQPSolver(problem)
+    with pytest.raises(SurrogateHopError, match="osqp"):
+        SQPSolver(hs071(), osqp_settings={"bogus": 1})
+    solver = SQPSolver(hs071())
+    with pytest.raises(SurrogateHopError, match="x0"):
+        solver.solve(np.zeros(3))
+    assert isinstance(hs071(), sqp.SQPProblem)
+
+
+def test_inconsistent_constraints_report_infeasible():
+    # x0 >= 1 and x0 <= 0 cannot both hold: every relaxation with theta > 0
+    # is infeasible and theta = 0 gives p = 0 at an infeasible point.
+    def fun(x):
+        return x @ x, 2 * x, np.array([x[0], x[0]]), np.array([[1.0, 0], [1, 0]])
+
+    problem = DenseProblem(2, 2, fun, cl=[1.0, -np.inf], cu=[np.inf, 0.0])
+    res = SQPSolver(problem).solve(np.array([0.5, 0.3]))
+    assert res.status == "infeasible" and not res.success
+    assert res.max_violation > 0.1
+
+
+def test_line_search_failure_is_reported_and_counted():
+    # The model is undefined away from the start point: every trial fails,
+    # the solver retries with a regularised B, then gives up.
+    x_start = np.array([1.0, 2.0])
+
+    def fun(x):
+        nan = 0.0 if np.array_equal(x, x_start) else np.nan
+        return (x @ x + nan, 2 * x, np.array([x.sum()]),
+                np.array([[1.0, 1.0]]))
+
+    problem = DenseProblem(2, 1, fun, cl=[0.0], cu=[0.0])
+    solver = SQPSolver(problem, max_line_search=4)
+    res = solver.solve(x_start)
+    assert res.status == "line_search_failed" and not res.success
+    np.testing.assert_array_equal(res.x, x_start)
+    assert res.iterations == 1
+    assert res.evaluations == problem.calls == 1 + (1 + sqp.MAX_RECOVERY) * 4

@@ -389,3 +389,22 @@ def test_line_search_failure_is_reported_and_counted():
     np.testing.assert_array_equal(res.x, x_start)
     assert res.iterations == 1
     assert res.evaluations == problem.calls == 1 + (1 + sqp.MAX_RECOVERY) * 4
+
+
+def test_bounds_only_problem_is_clipped_minimiser():
+    # m = 0: A is the identity alone.  min 0.5 sum d_i (x_i - a_i)^2 on a box
+    # has the closed-form solution clip(a, xl, xu).
+    d = np.array([1.0, 4.0, 0.5, 2.0])
+    a = np.array([2.0, -3.0, 0.3, 0.9])
+
+    def fun(x):
+        return (0.5 * d @ (x - a) ** 2, d * (x - a), np.zeros(0),
+                np.zeros((0, 4)))
+
+    problem = DenseProblem(4, 0, fun, xl=[-1, -1, -1, -1], xu=[1, 1, 1, 1])
+    res = SQPSolver(problem, hessian0=d).solve(np.zeros(4))
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, np.clip(a, -1, 1), atol=1e-9)
+    # Bound multipliers: y_x = -(grad f) at the solution.
+    np.testing.assert_allclose(res.y_x, -d * (res.x - a), atol=1e-7)
+    assert res.iterations <= 3

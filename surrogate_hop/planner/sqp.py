@@ -1,4 +1,4 @@
-"""Sequential quadratic programming on OSQP, for the receding-horizon planner.
+r"""Sequential quadratic programming on OSQP, for the receding-horizon planner.
 
 The planner solves the same small nonlinear program hundreds of times a
 second, each time from the previous solution.  This module is a lean SQP
@@ -10,8 +10,8 @@ Problem
 -------
 .. math::
 
-    \\min_x f(x) \\quad\\text{s.t.}\\quad c_l \\le c(x) \\le c_u,
-    \\qquad x_l \\le x \\le x_u
+    \min_x f(x) \quad\text{s.t.}\quad c_l \le c(x) \le c_u,
+    \qquad x_l \le x \le x_u
 
 Equality rows have ``cl == cu``; any bound may be infinite.  The problem
 object (see :class:`SQPProblem`) returns ``f``, its gradient, ``c`` and the
@@ -31,8 +31,8 @@ step ``p`` solves
 
 .. math::
 
-    \\min_p \\tfrac12 p' B p + g' p \\quad\\text{s.t.}\\quad
-    c_l - c \\le J p \\le c_u - c, \\qquad x_l - x \\le p \\le x_u - x,
+    \min_p \tfrac12 p' B p + g' p \quad\text{s.t.}\quad
+    c_l - c \le J p \le c_u - c, \qquad x_l - x \le p \le x_u - x,
 
 and the QP multipliers are the new multiplier estimates (OSQP rows
 ``A = [J; I]``, so the QP dual is ``(y_c, y_x)`` directly).
@@ -90,9 +90,10 @@ it is set to ``max(mu_needed, (mu + mu_needed) / 2)`` with
 ``mu_needed = (1 + MERIT_MARGIN_REL) max|y_c| + MERIT_MARGIN_ABS``.  Being at
 least ``max|y_c|`` makes the QP step a descent direction of ``phi``; letting
 the excess decay (Powell's rule) keeps a penalty inflated by early multiplier
-estimates from rejecting full steps near the solution (Maratos effect).  The directional derivative used by the Armijo test is the change
-of the linear model of ``phi``,
-``D = g'p + mu (||viol(c + J p)||_1 - ||viol(c)||_1)``.  Backtracking starts
+estimates from rejecting full steps near the solution (Maratos effect).
+The directional derivative used by the Armijo test is the change of the
+linear model of ``phi``, ``D = g'p + mu (||viol(c + J p)||_1 -
+||viol(c)||_1)``.  Backtracking starts
 at ``alpha = 1``, takes the minimiser of the quadratic interpolant of
 ``phi(x + alpha p)`` safeguarded to ``[0.1, 0.5] alpha``, and stops after
 ``max_line_search`` trials.  A failed line search triggers the same
@@ -179,10 +180,11 @@ _QP_INFEASIBLE = frozenset(int(s) for s in (
 ))
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
 
-# Bare ufunc reductions: ndarray.sum()/.max() add a Python-level wrapper that
-# costs more than the reduction itself at these sizes.
+# Hot-loop idiom, measured at n = 20: the ndarray methods (.dot, .max, .take)
+# and the bare np.add.reduce skip numpy's Python-level dispatch, which costs
+# more than the arithmetic itself at these sizes (e.g. a.dot(a) 0.3 us,
+# a @ a 0.55 us, np.max(a) 1.8 us, a.max() 0.75 us).
 _add_reduce = np.add.reduce
-_max_reduce = np.maximum.reduce
 
 # --- globalisation ----------------------------------------------------------
 ARMIJO_SLOPE = 1e-4        # fraction of the predicted merit decrease required
@@ -453,7 +455,7 @@ class SQPSolver:
         assert P.nnz == self.P_nnz and A.nnz == self.A_nnz
 
         # Preallocated QP data; the identity rows of A never change.
-        self._Px = np.ascontiguousarray(p_data)
+        self._Px = p_data.copy()   # OSQP may keep a reference to P.data
         self._Ax = np.ones(self.A_nnz)
         self._q = np.zeros(n)
         self._l = np.full(m + n, -np.inf)
@@ -503,7 +505,7 @@ class SQPSolver:
         # Sums of squares are finite iff every entry is, barring entries
         # beyond 1e154, which are as unusable as NaN.  Dots are the cheapest
         # reductions numpy offers (no Python-level wrapper).
-        if not math.isfinite(f + float(g @ g) + float(c @ c) + float(jd @ jd)):
+        if not math.isfinite(f + float(g.dot(g)) + float(c.dot(c)) + float(jd.dot(jd))):
             if at_start:
                 raise SurrogateHopError(
                     "evaluate() returned non-finite values at the start point; "
@@ -532,7 +534,7 @@ class SQPSolver:
             return 0.0
         v = np.maximum((self._cl - c) * self._cl_iscale,
                        (c - self._cu) * self._cu_iscale)
-        return max(float(_max_reduce(v)), 0.0)
+        return max(float(v.max()), 0.0)
 
     def _complementarity(self, x, c, y):
         """``max_i min(|y_i|, slack on the side y_i points to)``, rows then bounds.
@@ -545,13 +547,22 @@ class SQPSolver:
         z[self.m:] = x
         up = np.minimum(np.maximum(y, 0.0), self._hi - z)
         down = np.minimum(np.maximum(-y, 0.0), z - self._lo)
-        return max(float(_max_reduce(np.maximum(up, down, out=up))), 0.0)
+        return max(float(np.maximum(up, down, out=up).max()), 0.0)
 
     def _kkt_test(self, x, c, grad_lag, y):
-        """Convergence test at ``(x, y)``; cheapest measure first."""
-        return (float(_max_reduce(np.abs(grad_lag))) <= self.tol_opt
-                and self._feasibility(c) <= self.tol_feas
-                and self._complementarity(x, c, y) <= self.tol_opt)
+        """Convergence test at ``(x, y)``; cheapest measure first.
+
+        On success the (stationarity, complementarity) pair is kept in
+        ``self._passed`` for the result, so it is not computed twice.
+        """
+        stat = float(abs(grad_lag).max())
+        if stat > self.tol_opt or self._feasibility(c) > self.tol_feas:
+            return False
+        comp = self._complementarity(x, c, y)
+        if comp > self.tol_opt:
+            return False
+        self._passed = (stat, comp)
+        return True
 
     # -- QP ------------------------------------------------------------------
     def _solve_qp(self, g, c, jd, x, theta, matrices, p_ws, y_ws):
@@ -559,7 +570,7 @@ class SQPSolver:
         m = self.m
         l, u = self._l, self._u
         if matrices:
-            np.take(self._B, self._P_flat, out=self._Px)
+            self._B.take(self._P_flat, out=self._Px)   # flat indices into B
             self._Ax[self._jac_pos] = jd
         np.copyto(self._q, g)
         lc, uc = l[:m], u[:m]
@@ -587,7 +598,7 @@ class SQPSolver:
         if status in _QP_USABLE:
             p = np.array(res.x)
             y = np.array(res.y)
-            if np.isfinite(p.sum() + y.sum()):
+            if math.isfinite(float(p.dot(p)) + float(y.dot(y))):
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
@@ -633,16 +644,16 @@ class SQPSolver:
 
     def _bfgs_update(self, s, d):
         """Damped BFGS update of B with step ``s`` and gradient change ``d``."""
-        if s @ s <= BFGS_MIN_STEP:
+        if float(s.dot(s)) <= BFGS_MIN_STEP:
             return
         B = self._B
-        Bs = B @ s
-        sBs = float(s @ Bs)
-        sd = float(s @ d)
+        Bs = B.dot(s)
+        sBs = float(s.dot(Bs))
+        sd = float(s.dot(d))
         if self._fresh:
             self._fresh = False
             if sd > 0.0:
-                scale = min(max(float(d @ d) / sd, SHANNO_SCALE_RANGE[0]),
+                scale = min(max(float(d.dot(d)) / sd, SHANNO_SCALE_RANGE[0]),
                             SHANNO_SCALE_RANGE[1])
                 B *= scale
                 Bs *= scale
@@ -654,37 +665,43 @@ class SQPSolver:
             r = t * d + (1.0 - t) * Bs
         else:
             r = d.copy()
-        sr = float(s @ r)
+        sr = float(s.dot(r))
         if not sr > 0.0:
             return
-        # outer(v, v) is exactly symmetric in floating point, so B stays so.
+        # v_i v_j == v_j v_i exactly in floating point, so B stays symmetric.
         r *= 1.0 / math.sqrt(sr)
         Bs *= 1.0 / math.sqrt(sBs)
-        B += np.outer(r, r)
-        B -= np.outer(Bs, Bs)
+        B += r[:, None] * r
+        B -= Bs[:, None] * Bs
 
     # -- driver --------------------------------------------------------------
     def _read_bounds(self):
+        """Fetch the bounds (they may change between solves) and derived data."""
         n, m = self.n, self.m
         pr = self.problem
-        xl = np.array(pr.xl, dtype=float).reshape(-1)
-        xu = np.array(pr.xu, dtype=float).reshape(-1)
-        cl = np.array(pr.cl, dtype=float).reshape(-1)
-        cu = np.array(pr.cu, dtype=float).reshape(-1)
-        if xl.size != n or xu.size != n or cl.size != m or cu.size != m:
+        xl = np.asarray(pr.xl, dtype=float)
+        xu = np.asarray(pr.xu, dtype=float)
+        cl = np.asarray(pr.cl, dtype=float)
+        cu = np.asarray(pr.cu, dtype=float)
+        if (xl.shape != (n,) or xu.shape != (n,) or cl.shape != (m,)
+                or cu.shape != (m,)):
             raise SurrogateHopError(
-                f"bounds have sizes xl {xl.size}, xu {xu.size}, cl {cl.size}, "
-                f"cu {cu.size}; expected n={n} and m={m}")
-        if np.any(np.isnan(xl)) or np.any(np.isnan(xu)) or np.any(xl > xu):
-            raise SurrogateHopError("variable bounds need xl <= xu (no NaN)")
-        if np.any(np.isnan(cl)) or np.any(np.isnan(cu)) or np.any(cl > cu):
-            raise SurrogateHopError("constraint bounds need cl <= cu (no NaN)")
-        self._xl, self._xu, self._cl, self._cu = xl, xu, cl, cu
-        self._cl_iscale = 1.0 / (1.0 + np.abs(np.where(np.isfinite(cl), cl, 0.0)))
-        self._cu_iscale = 1.0 / (1.0 + np.abs(np.where(np.isfinite(cu), cu, 0.0)))
-        # Rows then bounds, in OSQP's order, for the complementarity measure.
-        self._lo = np.concatenate((cl, xl))
-        self._hi = np.concatenate((cu, xu))
+                f"bounds have shapes xl {xl.shape}, xu {xu.shape}, cl "
+                f"{cl.shape}, cu {cu.shape}; expected ({n},) and ({m},)")
+        # Stacked like OSQP's rows: constraints, then variable bounds.
+        lo = np.concatenate((cl, xl))
+        hi = np.concatenate((cu, xu))
+        # One comparison catches lo > hi and NaN (which compares False).
+        if not np.logical_and.reduce(lo <= hi):
+            raise SurrogateHopError(
+                "bounds need cl <= cu and xl <= xu, without NaN")
+        self._lo, self._hi = lo, hi
+        self._cl, self._xl = lo[:m], lo[m:]
+        self._cu, self._xu = hi[:m], hi[m:]
+        # 1 / (1 + |bound|); an infinite bound is never the violated one, and
+        # capping it keeps (-inf - c) * scale at -inf instead of NaN.
+        self._cl_iscale = 1.0 / (1.0 + np.minimum(np.abs(self._cl), 1e300))
+        self._cu_iscale = 1.0 / (1.0 + np.minimum(np.abs(self._cu), 1e300))
 
     def solve(self, x0, y0=None) -> SQPResult:
         """Solve the problem from ``x0``, reusing the OSQP instance and ``B``.
@@ -707,7 +724,7 @@ class SQPSolver:
         n, m = self.n, self.m
         self._read_bounds()
         x = np.array(x0, dtype=float).reshape(-1)
-        if x.size != n or not np.all(np.isfinite(x)):
+        if x.size != n or not math.isfinite(float(x.dot(x))):
             raise SurrogateHopError(f"x0 must be {n} finite numbers")
         np.clip(x, self._xl, self._xu, out=x)
         if y0 is None:
@@ -715,7 +732,7 @@ class SQPSolver:
             y_ws = self._y_last
         else:
             y = np.array(y0, dtype=float).reshape(-1)
-            if y.size != m + n or not np.all(np.isfinite(y)):
+            if y.size != m + n or not math.isfinite(float(y.dot(y))):
                 raise SurrogateHopError(
                     f"y0 must be m + n = {m + n} finite multipliers "
                     "(constraint rows, then variable bounds)")
@@ -724,6 +741,7 @@ class SQPSolver:
             self.reset_hessian()
         self._n_eval = 0
         self._n_qp_iter = 0
+        self._passed = None
 
         f, g, c, jd = self._evaluate(x, at_start=True)
         viol = self._violation_l1(c)
@@ -767,17 +785,18 @@ class SQPSolver:
                     y = yq
                     status = "converged"
                     break
-                if float(_max_reduce(np.abs(p))) <= tol_step:
+                if float(abs(p).max()) <= tol_step:
                     y = yq
+                    self._passed = None    # measures not computed: see below
                     status = ("converged" if self._feasibility(c) <= self.tol_feas
                               else "infeasible")
                     break
                 mu_needed = ((1.0 + MERIT_MARGIN_REL)
-                             * (float(_max_reduce(np.abs(yq_c))) if m else 0.0)
+                             * (float(abs(yq_c).max()) if m else 0.0)
                              + MERIT_MARGIN_ABS)
                 mu = max(mu_needed, MERIT_MU_RELAX * mu
                          + (1.0 - MERIT_MU_RELAX) * mu_needed)
-                slope = float(g @ p) + mu * (
+                slope = float(g.dot(p)) + mu * (
                     self._violation_l1(c + self._jp(jd, p)) - viol)
                 # A step that the linear model says cannot lower the merit is
                 # not searched: tiny accepted steps would stall the method.
@@ -810,14 +829,18 @@ class SQPSolver:
             if self._kkt_test(x, c, grad_lag_new, y):
                 status = "converged"
 
-        # Final measures at the returned pair (they may predate the last QP).
-        stat = float(_max_reduce(np.abs(g + self._jt(jd, y[:m]) + y[m:])))
-        comp = self._complementarity(x, c, y)
+        # Measures at the returned pair: those of the passing KKT test, or
+        # computed afresh (the pair may predate the last QP).
+        if status == "converged" and self._passed is not None:
+            stat, comp = self._passed
+        else:
+            stat = float(abs(g + self._jt(jd, y[:m]) + y[m:]).max())
+            comp = self._complementarity(x, c, y)
         z = self._z
         z[:m] = c
         z[m:] = x
-        max_violation = max(float(_max_reduce(np.maximum(self._lo - z,
-                                                          z - self._hi))), 0.0)
+        max_violation = max(float(np.maximum(self._lo - z, z - self._hi).max()),
+                            0.0)
         return SQPResult(
             x=x.copy(), y=np.array(y, dtype=float), f=float(f),
             success=status == "converged", status=status,

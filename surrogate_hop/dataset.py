@@ -1,0 +1,978 @@
+"""Sampling designs over the flat-contact step map and the HDF5 writer/reader.
+
+The exact map (``exact.step_flat_batch``) takes rows (xd, y_rel, theta, Pb,
+Pt). The design is laid out in *sampling coordinates* (xd, v_td, theta, Pb,
+Pt) instead, where
+
+    v_td = sqrt(2 (y_rel - cos theta))
+
+is the vertical speed at touchdown (MODEL.md, "Descent"). The map has a
+square-root corner in y_rel at y_rel = cos theta; in v_td it is smooth, and
+the surrogates are polynomials in v_td, so the design is uniform in v_td. The
+stored input column is y_rel = cos theta + v_td^2 / 2, the map's own input.
+
+Only the apex height *relative to the contact height* is sampled: the flat map
+is invariant under a vertical shift of apex and ground together (tested in
+``tests/test_dataset.py``), so one flat map serves every block height.
+
+File layout (format "surrogate-hop-dataset", version 1)::
+
+    /inputs      (n, 5) float64   xd, y_rel, theta [rad], Pb, Pt
+    /outputs     (n, 4) float64   dx, xd_next, y_rel_next, E   (NaN: failed step)
+    /status      (n,)   int8      exact.STATUS code; -1 = not computed yet
+    /stance      (n, 6) float64   q_takeoff, xd_takeoff, yd_takeoff, l_min,
+                                  t_compression, t_restitution (NaN unless the
+                                  leg took off)
+    /chunk_done  (n_chunks,) bool chunk k holds rows [k c, (k+1) c), c = chunk_size
+
+and root attributes for everything needed to reproduce or resume the file
+(beta, tolerances, box, sampler, seed, versions, column names, ``complete``).
+
+Crash safety: a chunk's rows are written and flushed before its
+``chunk_done`` flag is set and flushed, so a killed run (even SIGKILL) loses
+at most the chunk in flight, and ``generate(..., resume=True)`` recomputes
+exactly the missing chunks; any chunk of the design can be drawn on its own,
+so the resumed file equals an uninterrupted one byte for byte. HDF5 file
+locking stays on (it stops two writers on one file); the kernel drops the
+lock of a dead process, so a killed file needs no clean-up. To peek at a
+file while it is being written, open it with ``h5py.File(path, "r",
+locking=False)``.
+
+>>> from surrogate_hop import dataset
+>>> info = dataset.generate("ds.h5", n=20_000)          # doctest: +SKIP
+>>> ds = dataset.load("ds.h5")                          # doctest: +SKIP
+>>> ds.inputs.shape, ds.outputs.shape                   # doctest: +SKIP
+((20000, 5), (20000, 4))
+"""
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from . import exact
+from .errors import SurrogateHopError
+
+__all__ = ["Box", "DEFAULT_BOX", "parse_box", "design", "generate", "DatasetInfo",
+           "load", "Dataset", "read_attrs", "SAMPLERS", "SAMPLING_COORDINATES",
+           "INPUT_COLUMNS", "OUTPUT_COLUMNS", "STANCE_COLUMNS", "FORMAT",
+           "FORMAT_VERSION", "NOT_COMPUTED"]
+
+FORMAT = "surrogate-hop-dataset"   # root attribute that marks our files
+FORMAT_VERSION = 1                 # bump on any change of layout or meaning
+
+SAMPLING_COORDINATES = ("xd", "v_td", "theta", "Pb", "Pt")
+INPUT_COLUMNS = exact.INPUT_COLUMNS      # (xd, y_rel, theta, Pb, Pt)
+OUTPUT_COLUMNS = exact.OUTPUT_COLUMNS    # (dx, xd_next, y_rel_next, E)
+# Stance columns kept beside the map outputs: the takeoff state and the phase
+# times let a surrogate model the stance alone and keep the flights exact,
+# and they exist (unlike the outputs) for steps that fail only in flight.
+STANCE_COLUMNS = ("q_takeoff", "xd_takeoff", "yd_takeoff", "l_min",
+                  "t_compression", "t_restitution")
+_STANCE_INDEX = [exact.FULL_COLUMNS.index(c) for c in STANCE_COLUMNS]
+_OUTPUT_INDEX = [exact.FULL_COLUMNS.index(c) for c in OUTPUT_COLUMNS]
+
+SAMPLERS = ("sobol", "lhs")
+NOT_COMPUTED = -1          # status fill value: the row's chunk is not done yet
+SOBOL_MAX_POINTS = 2 ** 30  # scipy's Sobol engine with its default 30 bits
+# HDF5 caps a chunk at 4 GiB; far below that a huge chunk already defeats
+# the point of chunks (progress, and the work lost to an interrupt).
+MAX_CHUNK_SIZE = 2 ** 24
+COMPRESSION = dict(compression="gzip", compression_opts=4, shuffle=True)
+# gzip rather than lzf: every HDF5 build reads it. Level 4 costs far less
+# than the step map itself; random doubles barely shrink, but the NaN and
+# status columns do.
+
+# Attributes that must match for --resume to append to a file.
+_RESUME_KEYS = ("n", "seed", "sampler", "chunk_size", "beta", "rtol", "atol", "box")
+
+
+# ---------------------------------------------------------------------------
+# The input box
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Box:
+    """Axis-aligned box in sampling coordinates (xd, v_td, theta, Pb, Pt).
+
+    Parameters
+    ----------
+    low, high : array_like, shape (5,)
+        Lower and upper ends per coordinate; theta in radians. Stored as
+        read-only float64 arrays.
+    """
+    low: np.ndarray
+    high: np.ndarray
+    names = SAMPLING_COORDINATES
+
+    def __post_init__(self):
+        low = np.array(self.low, dtype=np.float64).reshape(-1)
+        high = np.array(self.high, dtype=np.float64).reshape(-1)
+        if low.shape != (5,) or high.shape != (5,):
+            raise SurrogateHopError(
+                f"a box needs 5 lower and 5 upper ends {self.names}, got "
+                f"{low.size} and {high.size}")
+        for i, name in enumerate(self.names):
+            lo, hi = low[i], high[i]
+            shown = _bounds_text(name, lo, hi)
+            if not (np.isfinite(lo) and np.isfinite(hi)):
+                raise SurrogateHopError(f"box {shown}: the ends must be finite numbers")
+            if not lo < hi:
+                raise SurrogateHopError(f"box {shown}: the lower end must be below the upper end")
+        if low[0] <= 0:
+            raise SurrogateHopError(f"box {_bounds_text('xd', low[0], high[0])}: the apex "
+                                    "speed must be positive (the hopper moves forward)")
+        if low[1] < 0:
+            raise SurrogateHopError(f"box {_bounds_text('v_td', low[1], high[1])}: the "
+                                    "touchdown speed v_td must be >= 0")
+        if low[2] < 0 or high[2] >= 0.5 * np.pi:
+            raise SurrogateHopError(f"box {_bounds_text('theta', low[2], high[2])}: the leg "
+                                    "angle must lie in 0 <= theta_deg < 90")
+        for i in (3, 4):
+            if low[i] < 0:
+                raise SurrogateHopError(f"box {_bounds_text(self.names[i], low[i], high[i])}: "
+                                        "forces must be >= 0")
+        low.flags.writeable = False
+        high.flags.writeable = False
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
+    def __eq__(self, other):
+        if not isinstance(other, Box):
+            return NotImplemented
+        return bool(np.array_equal(self.low, other.low) and np.array_equal(self.high, other.high))
+
+    def __hash__(self):
+        return hash((self.low.tobytes(), self.high.tobytes()))
+
+    def __repr__(self):
+        return f"Box({self.to_text()!r})"
+
+    @property
+    def width(self):
+        """ndarray, shape (5,): high - low."""
+        return self.high - self.low
+
+    def to_text(self):
+        """The box as ``parse_box`` reads it (theta in degrees)."""
+        return ",".join(_bounds_text(name, lo, hi)
+                        for name, lo, hi in zip(self.names, self.low, self.high))
+
+    def to_inputs(self, U):
+        """Map unit-cube samples to exact-map input rows.
+
+        Parameters
+        ----------
+        U : array_like, shape (n, 5)
+            Points of [0, 1)^5, columns in the order of ``names``.
+
+        Returns
+        -------
+        Q : ndarray, shape (n, 5)
+            (xd, y_rel, theta, Pb, Pt) with y_rel = cos(theta) + v_td^2 / 2.
+        """
+        U = _as_rows(U, "U")
+        return sampling_to_inputs(self.low + U * self.width)
+
+    def sampling_coordinates(self, Q):
+        """Exact-map input rows -> sampling coordinates (inverse of the y_rel map).
+
+        Parameters
+        ----------
+        Q : array_like, shape (n, 5)
+            (xd, y_rel, theta, Pb, Pt).
+
+        Returns
+        -------
+        S : ndarray, shape (n, 5)
+            (xd, v_td, theta, Pb, Pt); v_td is NaN where y_rel < cos(theta).
+        """
+        return inputs_to_sampling(Q)
+
+    def to_unit(self, Q):
+        """Exact-map input rows -> coordinates scaled to the unit cube, shape (n, 5)."""
+        return (inputs_to_sampling(Q) - self.low) / self.width
+
+    def contains(self, Q, rtol=1e-12):
+        """Whether each input row lies in the box (up to ``rtol`` of the widths).
+
+        Returns
+        -------
+        ndarray of bool, shape (n,)
+        """
+        S = inputs_to_sampling(Q)
+        slack = rtol * self.width
+        return np.all((S >= self.low - slack) & (S <= self.high + slack), axis=1)
+
+
+def _bounds_text(name, lo, hi):
+    """'name=lo:hi' with theta shown in degrees, as parse_box reads it."""
+    if name == "theta":
+        name, lo, hi = "theta_deg", math.degrees(lo), math.degrees(hi)
+    return f"{name}={lo:.10g}:{hi:.10g}"
+
+
+def sampling_to_inputs(S):
+    """(xd, v_td, theta, Pb, Pt) -> (xd, y_rel, theta, Pb, Pt), shape (n, 5)."""
+    Q = np.array(_as_rows(S, "S"), dtype=np.float64)
+    Q[:, 1] = np.cos(Q[:, 2]) + 0.5 * Q[:, 1] ** 2
+    return Q
+
+
+def inputs_to_sampling(Q):
+    """(xd, y_rel, theta, Pb, Pt) -> (xd, v_td, theta, Pb, Pt), shape (n, 5).
+
+    The drop y_rel - cos(theta) is clipped at 0 only against rounding (a
+    relative 1e-12 of y_rel); a clearly negative drop gives NaN.
+    """
+    S = np.array(_as_rows(Q, "Q"), dtype=np.float64)
+    drop = S[:, 1] - np.cos(S[:, 2])
+    rounding = drop < 0
+    rounding &= drop > -1e-12 * np.maximum(np.abs(S[:, 1]), 1.0)
+    drop[rounding] = 0.0
+    with np.errstate(invalid="ignore"):
+        S[:, 1] = np.sqrt(2.0 * drop)
+    return S
+
+
+def _as_rows(A, name):
+    A = np.asarray(A, dtype=np.float64)
+    if A.ndim == 1 and A.shape[0] == 5:
+        A = A[None, :]
+    if A.ndim != 2 or A.shape[1] != 5:
+        raise SurrogateHopError(f"{name} must have shape (n, 5), got shape {A.shape}")
+    return A
+
+
+# Default sampled domain, one constant (the planner's operating range).
+# - theta in [5, 30] deg, Pb and Pt in [0, 5]: the paper's control bounds,
+#   which the planner enforces, so the surrogate never leaves them in theta/Pb/Pt.
+# - xd in [0.5, 1.9]: around the start and final speed 1.1 with room for the
+#   speed changes the planner uses on stones and stairs (short steps at low
+#   speed, long ones over ditches at high speed).
+# - v_td in [0.02, 1.1]: energy-optimal hops have a low apex close to cos
+#   theta (v_td -> 0), so the box reaches down to it; 0 itself is a touchdown
+#   with no vertical speed (degenerate descent), hence 0.02. The top covers an
+#   apex 1.2 above a top stepping down a 0.25 stair at theta = 30 deg:
+#   sqrt(2 (1.45 - cos 30deg)) = 1.08.
+# The planner engineer checks this box against closed-loop apex states.
+DEFAULT_BOX = Box(low=[0.5, 0.02, math.radians(5.0), 0.0, 0.0],
+                  high=[1.9, 1.1, math.radians(30.0), 5.0, 5.0])
+
+_BOX_KEYS = {"xd": 0, "v_td": 1, "theta_deg": 2, "Pb": 3, "Pt": 4}
+
+
+def parse_box(text, base=None):
+    """Parse a box like ``"xd=0.5:1.9,v_td=0.02:1.1,theta_deg=5:30,Pb=0:5,Pt=0:5"``.
+
+    Parameters
+    ----------
+    text : str
+        Comma-separated ``name=low:high``; names xd, v_td, theta_deg (leg
+        angle in degrees), Pb, Pt. Any subset: the others keep ``base``.
+    base : Box, optional
+        The box to override (default ``DEFAULT_BOX``).
+
+    Returns
+    -------
+    Box
+    """
+    base = DEFAULT_BOX if base is None else base
+    low, high = base.low.copy(), base.high.copy()
+    known = ", ".join(_BOX_KEYS)
+    seen = set()
+    parts = [p.strip() for p in str(text).split(",") if p.strip()]
+    if not parts:
+        raise SurrogateHopError(f"empty box {text!r}: give name=low:high pairs for {known}")
+    for part in parts:
+        name, eq, bounds = (s.strip() for s in part.partition("="))
+        if not eq:
+            raise SurrogateHopError(f"box entry {part!r} is not name=low:high (names: {known})")
+        if name == "theta":
+            raise SurrogateHopError("give the leg angle in degrees as theta_deg=low:high "
+                                    f"(box entry {part!r})")
+        if name not in _BOX_KEYS:
+            raise SurrogateHopError(f"unknown box coordinate {name!r}; use {known}")
+        if name in seen:
+            raise SurrogateHopError(f"box coordinate {name!r} is given twice")
+        seen.add(name)
+        lo_text, colon, hi_text = bounds.partition(":")
+        try:
+            if not colon:
+                raise ValueError
+            lo, hi = float(lo_text), float(hi_text)
+        except ValueError:
+            raise SurrogateHopError(f"box entry {part!r}: expected two numbers as "
+                                    f"{name}=low:high") from None
+        if name == "theta_deg":
+            lo, hi = math.radians(lo), math.radians(hi)
+        i = _BOX_KEYS[name]
+        low[i], high[i] = lo, hi
+    return Box(low, high)
+
+
+# ---------------------------------------------------------------------------
+# Designs
+# ---------------------------------------------------------------------------
+
+def design(n, seed=0, sampler="sobol", *, start=0, stop=None):
+    """Rows ``start:stop`` of an n-point space-filling design of [0, 1)^5.
+
+    Any slice is computed without the rest (Sobol: ``fast_forward``; a Latin
+    hypercube depends on n as a whole and is regenerated from the seed, which
+    is cheap), so chunk k of a resumed run is bit-identical to the same
+    chunk of an uninterrupted run.
+
+    Parameters
+    ----------
+    n : int
+        Points in the whole design.
+    seed : int
+        Seed of the scrambling (Sobol) or of the permutations (LHS).
+    sampler : {"sobol", "lhs"}
+        Scrambled Sobol sequence (the first n points; n need not be a power
+        of 2) or Latin hypercube.
+    start, stop : int
+        Row range, 0 <= start <= stop <= n (default: all rows).
+
+    Returns
+    -------
+    U : ndarray, shape (stop - start, 5)
+    """
+    from scipy.stats import qmc
+
+    n = _positive_int(n, "n")
+    seed = _seed(seed)
+    sampler = _sampler(sampler, n)
+    stop = n if stop is None else int(stop)
+    start = int(start)
+    if not 0 <= start <= stop <= n:
+        raise SurrogateHopError(f"design rows {start}:{stop} are outside 0:{n}")
+    if sampler == "lhs":
+        return qmc.LatinHypercube(d=5, seed=seed).random(n)[start:stop]
+    engine = qmc.Sobol(d=5, scramble=True, seed=seed)
+    if start:
+        engine.fast_forward(start)
+    with warnings.catch_warnings():
+        # Balance needs 2^m points from the start; the first n points of the
+        # sequence are still a low-discrepancy set, which is all we need.
+        warnings.filterwarnings("ignore", message=".*balance properties of Sobol",
+                                category=UserWarning)
+        return engine.random(stop - start)
+
+
+# ---------------------------------------------------------------------------
+# Writer
+# ---------------------------------------------------------------------------
+
+@dataclass
+class DatasetInfo:
+    """What ``generate`` did.
+
+    Attributes
+    ----------
+    path : str
+    n : int
+        Rows of the full design.
+    n_done : int
+        Rows computed so far (over all runs on the file).
+    complete : bool
+    status_counts : dict of str -> int
+        Over the rows done, every name of ``exact.STATUS``.
+    elapsed : float
+        Wall time of this call [s].
+    rows_per_second : float
+        Rows computed by this call per second of computing (NaN if none).
+    n_computed : int
+        Rows computed by this call.
+    settings : dict
+        The options the file was written with (for the resume hint).
+    """
+    path: str
+    n: int
+    n_done: int
+    complete: bool
+    status_counts: dict
+    elapsed: float
+    rows_per_second: float
+    n_computed: int = 0
+    settings: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def success_rate(self):
+        """Fraction of the done rows whose step reached the next apex."""
+        return self.status_counts.get("ok", 0) / self.n_done if self.n_done else float("nan")
+
+    def summary(self):
+        """A few human-readable lines."""
+        state = "complete" if self.complete else "incomplete"
+        lines = [f"{self.path}: {self.n_done} of {self.n} rows done ({state})"]
+        if self.n_done:
+            lines.append(f"  steps ok: {self.status_counts.get('ok', 0)} "
+                         f"({100 * self.success_rate:.2f}%)")
+            fails = [f"{name} {c}" for name, c in self.status_counts.items()
+                     if name != "ok" and c]
+            if fails:
+                lines.append("  failed: " + ", ".join(fails))
+        if self.n_computed:
+            lines.append(f"  computed {self.n_computed} rows in {self.elapsed:.1f} s "
+                         f"({self.rows_per_second:,.0f} rows/s)")
+        elif self.complete:
+            lines.append("  already complete: nothing to compute")
+        if not self.complete:
+            lines.append("  finish it with: " + _resume_command(self.path, self.settings))
+        return "\n".join(lines)
+
+
+def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.BETA,
+             rtol=exact.RTOL, atol=exact.ATOL, chunk_size=8192, resume=False,
+             force=False, progress=True):
+    """Sample the exact flat-contact step map into an HDF5 file, chunk by chunk.
+
+    Each chunk of ``chunk_size`` design rows is computed in parallel over the
+    cores, written and flushed, and only then marked in ``/chunk_done`` (and
+    flushed again), so a crash or a kill loses at most the chunk in flight;
+    ``resume=True`` computes the chunks not yet done, bit-identical to an
+    uninterrupted run.
+
+    Ctrl-C and SIGTERM finish writing the chunk in flight, close the file and
+    raise KeyboardInterrupt (a second signal raises at once; the file is still
+    closed). The handlers are installed only during the call.
+
+    Parameters
+    ----------
+    path : str or Path
+        HDF5 file to write.
+    n : int
+        Rows of the design.
+    seed : int
+        Seed of the design.
+    sampler : {"sobol", "lhs"}
+        See ``design``.
+    box : Box, optional
+        Sampled box in sampling coordinates (default ``DEFAULT_BOX``).
+    beta, rtol, atol : float
+        Leg gain and DOP853 tolerances of the exact map.
+    chunk_size : int
+        Rows per work chunk and per HDF5 chunk.
+    resume : bool
+        Complete an existing file written with the same options (n, seed,
+        sampler, box, beta, rtol, atol, chunk_size); a missing file is started.
+    force : bool
+        Overwrite an existing file.
+    progress : bool
+        Show a progress bar (rows/s) on stderr.
+
+    Returns
+    -------
+    DatasetInfo
+
+    Raises
+    ------
+    SurrogateHopError
+        Bad options, an unwritable path, an existing file without ``force``
+        or ``resume``, or a file that cannot be resumed.
+    KeyboardInterrupt
+        On Ctrl-C or SIGTERM, after the finished chunks are safely recorded.
+    """
+    t_start = time.perf_counter()
+    settings = _settings(n, seed, sampler, box, beta, rtol, atol, chunk_size)
+    n, chunk_size = settings["n"], settings["chunk_size"]
+    box = settings["box"]
+    if resume and force:
+        raise SurrogateHopError("--resume and --force exclude each other: resume keeps "
+                                "the file, force starts it over")
+    # The exact map's own checks of beta/rtol/atol, before touching the file;
+    # this also loads the compiled kernel so the progress bar times the work only.
+    exact.step_flat_batch(np.empty((0, 5)), settings["beta"], settings["rtol"],
+                          settings["atol"], full=True)
+    path = _writable_path(path)
+    shown = str(path)
+    settings["path"] = shown
+
+    if path.exists() and not (resume or force):
+        raise SurrogateHopError(f"{shown} exists; use --force to overwrite it or "
+                                "--resume to complete it")
+    n_computed = 0
+    t_compute = 0.0
+    # The signal guard spans opening to closing, so no signal can land
+    # between the last write and the close.
+    with _StopOnSignal() as stop:
+        f = _open_for_resume(path, settings) if resume and path.exists() else _create(path, settings)
+        bar = None
+        try:
+            done = np.asarray(f["chunk_done"][:], dtype=bool)
+            todo = np.flatnonzero(~done)
+            if len(todo):
+                from tqdm import tqdm
+
+                f.attrs["complete"] = False
+                # A Latin hypercube is one object of n points: draw it once.
+                U_all = design(n, settings["seed"], "lhs") if settings["sampler"] == "lhs" else None
+                bar = tqdm(total=n, initial=int(_row_mask(done, n, chunk_size).sum()),
+                           unit="rows", unit_scale=True, desc="dataset", file=sys.stderr,
+                           disable=not progress, dynamic_ncols=True, smoothing=0.1)
+            for k in todo:
+                a, b = _chunk_rows(k, n, chunk_size)
+                t0 = time.perf_counter()
+                U = U_all[a:b] if U_all is not None else design(
+                    n, settings["seed"], "sobol", start=a, stop=b)
+                Q = box.to_inputs(U)
+                F, status = exact.step_flat_batch(Q, settings["beta"], settings["rtol"],
+                                                  settings["atol"], full=True, parallel=True)
+                f["inputs"][a:b] = Q
+                f["outputs"][a:b] = F[:, _OUTPUT_INDEX]
+                f["status"][a:b] = status.astype(np.int8)
+                f["stance"][a:b] = F[:, _STANCE_INDEX]
+                f.flush()
+                # Marked only once the rows are on disk: a kill before this
+                # line leaves the chunk to be recomputed, never half-trusted.
+                f["chunk_done"][k] = True
+                f.flush()
+                t_compute += time.perf_counter() - t0
+                n_computed += b - a
+                bar.update(b - a)
+                if stop.requested:
+                    raise KeyboardInterrupt
+            done = np.asarray(f["chunk_done"][:], dtype=bool)
+            complete = bool(done.all())
+            f.attrs["complete"] = complete
+            rows = _row_mask(done, n, chunk_size)
+            counts = _status_counts(f["status"][:], rows)
+        finally:
+            if bar is not None:
+                bar.close()
+            f.close()
+    # A signal that came after the last chunk stops nothing: the work is done.
+    return DatasetInfo(
+        path=shown, n=n, n_done=int(rows.sum()), complete=complete, status_counts=counts,
+        elapsed=time.perf_counter() - t_start,
+        rows_per_second=n_computed / t_compute if n_computed else float("nan"),
+        n_computed=n_computed, settings=settings)
+
+
+def _chunk_rows(k, n, chunk_size):
+    """Row range [a, b) of chunk k."""
+    a = int(k) * chunk_size
+    return a, min(n, a + chunk_size)
+
+
+def _row_mask(chunk_done, n, chunk_size):
+    """ndarray of bool, shape (n,): rows whose chunk is done."""
+    return np.repeat(np.asarray(chunk_done, dtype=bool), chunk_size)[:n]
+
+
+def _status_counts(status, rows):
+    """dict name -> count of ``status`` over the rows selected by the mask ``rows``."""
+    codes = np.asarray(status)[rows].astype(np.int64)
+    return {name: int(np.count_nonzero(codes == code)) for code, name in exact.STATUS.items()}
+
+
+class _StopOnSignal:
+    """Turn SIGINT and SIGTERM into a stop after the chunk in flight.
+
+    The step map runs in compiled code that Python signal handlers cannot
+    interrupt anyway; deferring the stop to the end of the chunk keeps its
+    work and never interrupts an HDF5 write. A second signal raises
+    KeyboardInterrupt at once (the caller still closes the file). Handlers
+    are installed only from the main thread (the only one allowed to), not
+    over a signal the process ignores, and restored on exit.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self._old = {}
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old = signal.getsignal(sig)
+                if old is signal.SIG_IGN:
+                    continue
+                self._old[sig] = old
+                signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            # None: a handler installed outside Python; the default is the
+            # best we can put back.
+            signal.signal(sig, signal.SIG_DFL if old is None else old)
+        return False
+
+
+def _settings(n, seed, sampler, box, beta, rtol, atol, chunk_size):
+    """Validated options, as stored in (and compared against) the file."""
+    n = _positive_int(n, "n")
+    chunk_size = _positive_int(chunk_size, "chunk_size")
+    if chunk_size > MAX_CHUNK_SIZE:
+        raise SurrogateHopError(f"chunk_size={chunk_size} is too large; use at most "
+                                f"{MAX_CHUNK_SIZE} rows (a few thousand is plenty)")
+    box = DEFAULT_BOX if box is None else box
+    if not isinstance(box, Box):
+        raise SurrogateHopError(f"box must be a dataset.Box (see parse_box), got "
+                                f"{type(box).__name__}")
+    floats = {}
+    for name, v in (("beta", beta), ("rtol", rtol), ("atol", atol)):
+        try:
+            floats[name] = float(v)
+        except (TypeError, ValueError):
+            raise SurrogateHopError(f"{name} must be a number, got {v!r}") from None
+    return dict(n=n, seed=_seed(seed), sampler=_sampler(sampler, n), box=box,
+                chunk_size=chunk_size, **floats)
+
+
+def _positive_int(v, name):
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise SurrogateHopError(f"{name} must be a whole number >= 1, got {v!r}")
+    if v < 1:
+        raise SurrogateHopError(f"{name} must be >= 1, got {v}")
+    return int(v)
+
+
+def _seed(v):
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 0:
+        raise SurrogateHopError(f"seed must be a whole number >= 0, got {v!r}")
+    return int(v)
+
+
+def _sampler(v, n):
+    if v not in SAMPLERS:
+        raise SurrogateHopError(f"unknown sampler {v!r}; use one of {', '.join(SAMPLERS)}")
+    if v == "sobol" and n > SOBOL_MAX_POINTS:
+        raise SurrogateHopError(f"n={n} exceeds the {SOBOL_MAX_POINTS} points of the Sobol "
+                                "engine; use a smaller n or --sampler lhs")
+    return v
+
+
+def _writable_path(path):
+    """Path of a file we may create or rewrite, or a clear error."""
+    try:
+        path = Path(os.fspath(path)).expanduser()
+    except TypeError:
+        raise SurrogateHopError(f"the dataset path must be a file name, got {path!r}") from None
+    folder = path.parent
+    if path.is_dir():
+        raise SurrogateHopError(f"{path} is a folder; give a file name such as {path / 'dataset.h5'}")
+    if not folder.is_dir():
+        raise SurrogateHopError(f"folder {folder} does not exist; create it first or "
+                                "choose another path")
+    if path.exists():
+        if not os.access(path, os.W_OK):
+            raise SurrogateHopError(f"cannot write {path} (permission denied); choose another path")
+    elif not os.access(folder, os.W_OK | os.X_OK):
+        raise SurrogateHopError(f"cannot write in folder {folder} (permission denied); "
+                                "choose another path")
+    return path
+
+
+def _open_h5(path, mode):
+    """h5py.File with clear errors for the usual ways of failing.
+
+    HDF5 file locks (flock) are kept: they stop two writers, or a reader and
+    a writer, from using one file at once, and the kernel releases them when
+    a writer dies, even by SIGKILL, so a killed run can always be resumed.
+    "best-effort" ignores file systems without locks (some NFS mounts).
+    """
+    import h5py
+
+    if mode != "w" and not h5py.is_hdf5(path):
+        raise SurrogateHopError(f"{path} is not an HDF5 file; give a dataset written by "
+                                "'surrogate-hop dataset'")
+    try:
+        return h5py.File(path, mode, locking="best-effort")
+    except BlockingIOError:
+        raise SurrogateHopError(f"{path} is open in another process (is another "
+                                "'surrogate-hop dataset' writing it?); wait for it to "
+                                "finish or stop it") from None
+    except OSError as exc:
+        raise SurrogateHopError(f"cannot open {path} as HDF5 ({exc}); if a run was "
+                                "killed while saving, start over with --force") from None
+
+
+def _create(path, settings):
+    """A new, empty dataset file with all attributes; returned open."""
+    import h5py
+    import numba
+    import scipy
+
+    n, chunk_size = settings["n"], settings["chunk_size"]
+    rows = min(chunk_size, n)    # an HDF5 chunk may not exceed a fixed dimension
+    f = _open_h5(path, "w")
+    try:
+        f.create_dataset("inputs", shape=(n, 5), dtype=np.float64, chunks=(rows, 5),
+                         fillvalue=np.nan, **COMPRESSION)
+        f.create_dataset("outputs", shape=(n, 4), dtype=np.float64, chunks=(rows, 4),
+                         fillvalue=np.nan, **COMPRESSION)
+        f.create_dataset("status", shape=(n,), dtype=np.int8, chunks=(rows,),
+                         fillvalue=NOT_COMPUTED, **COMPRESSION)
+        f.create_dataset("stance", shape=(n, len(STANCE_COLUMNS)), dtype=np.float64,
+                         chunks=(rows, len(STANCE_COLUMNS)), fillvalue=np.nan, **COMPRESSION)
+        # Contiguous and allocated now: marking a chunk done then rewrites one
+        # byte in place instead of reallocating a compressed chunk.
+        f.create_dataset("chunk_done", data=np.zeros(-(-n // chunk_size), dtype=bool))
+        a = f.attrs
+        a["format"] = FORMAT
+        a["format_version"] = FORMAT_VERSION
+        a["n"] = n
+        a["chunk_size"] = chunk_size
+        a["seed"] = settings["seed"]
+        a["sampler"] = settings["sampler"]
+        a["beta"] = settings["beta"]
+        a["rtol"] = settings["rtol"]
+        a["atol"] = settings["atol"]
+        a["box_low"] = settings["box"].low
+        a["box_high"] = settings["box"].high
+        a["box_coordinates"] = list(SAMPLING_COORDINATES)
+        a["box_text"] = settings["box"].to_text()
+        a["input_columns"] = list(INPUT_COLUMNS)
+        a["output_columns"] = list(OUTPUT_COLUMNS)
+        a["stance_columns"] = list(STANCE_COLUMNS)
+        a["status_names"] = json.dumps({str(c): name for c, name in exact.STATUS.items()})
+        a["version"] = __version__
+        a["numba_version"] = numba.__version__
+        a["scipy_version"] = scipy.__version__
+        a["numpy_version"] = np.__version__
+        a["h5py_version"] = h5py.__version__
+        a["hdf5_version"] = h5py.version.hdf5_version
+        a["complete"] = False
+        f.flush()
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def _check_format(path, f):
+    """Raise unless f is a dataset of this format with its datasets in place."""
+    fmt = f.attrs.get("format")
+    if isinstance(fmt, bytes):
+        fmt = fmt.decode()
+    if fmt != FORMAT:
+        raise SurrogateHopError(f"{path} is an HDF5 file but not a surrogate-hop dataset "
+                                "(no format attribute); give a file written by "
+                                "'surrogate-hop dataset'")
+    version = int(f.attrs.get("format_version", -1))
+    if version > FORMAT_VERSION:
+        raise SurrogateHopError(f"{path} has dataset format version {version}, newer than "
+                                f"this surrogate-hop ({__version__}) reads; upgrade the package")
+    if version != FORMAT_VERSION:
+        raise SurrogateHopError(f"{path} has unknown dataset format version {version}")
+    n = int(f.attrs["n"])
+    n_chunks = -(-n // int(f.attrs["chunk_size"]))
+    shapes = {"inputs": (n, 5), "outputs": (n, 4), "status": (n,),
+              "stance": (n, len(STANCE_COLUMNS)), "chunk_done": (n_chunks,)}
+    for name, shape in shapes.items():
+        if name not in f or f[name].shape != shape:
+            raise SurrogateHopError(f"{path} is a damaged dataset: /{name} is missing or "
+                                    f"not of shape {shape}; generate it again with --force")
+
+
+def _open_for_resume(path, settings):
+    """Open an existing dataset for writing after checking it matches settings.
+
+    The checks read the file read-only, so a refused resume leaves it untouched.
+    """
+    with _open_h5(path, "r") as f:
+        _check_format(path, f)
+        stored = _decode_attrs(f.attrs)
+        for key in _RESUME_KEYS:
+            if key == "box":
+                same = (np.array_equal(stored["box_low"], settings["box"].low)
+                        and np.array_equal(stored["box_high"], settings["box"].high))
+                old = Box(stored["box_low"], stored["box_high"]).to_text()
+                new = settings["box"].to_text()
+            else:
+                old, new = stored[key], settings[key]
+                same = old == new
+            if not same:
+                raise SurrogateHopError(
+                    f"{path} was written with {key}={old}, not {key}={new}; resume with "
+                    "the same options, or use --force to start over")
+        # The design must still come out the same (a different scipy could
+        # draw it differently): regenerate one done chunk and compare.
+        done = np.flatnonzero(f["chunk_done"][:])
+        if len(done):
+            a, b = _chunk_rows(done[0], settings["n"], settings["chunk_size"])
+            U = design(settings["n"], settings["seed"], settings["sampler"], start=a, stop=b)
+            if not np.array_equal(settings["box"].to_inputs(U), f["inputs"][a:b]):
+                raise SurrogateHopError(
+                    f"{path}: this installation draws a different design than the one "
+                    f"that wrote the file (scipy {stored.get('scipy_version')} then, "
+                    f"{_scipy_version()} now); resume with that scipy or start over with --force")
+    return _open_h5(path, "r+")
+
+
+def _scipy_version():
+    import scipy
+    return scipy.__version__
+
+
+def _resume_command(path, settings):
+    """The command line that completes the file (non-default options only)."""
+    words = ["surrogate-hop", "dataset", str(path)]
+    defaults = dict(n=200_000, seed=0, sampler="sobol", beta=exact.BETA, rtol=exact.RTOL,
+                    atol=exact.ATOL, chunk_size=8192)
+    flags = dict(n="-n", seed="--seed", sampler="--sampler", beta="--beta", rtol="--rtol",
+                 atol="--atol", chunk_size="--chunk")
+    for key, flag in flags.items():
+        if key in settings and settings[key] != defaults[key]:
+            words += [flag, f"{settings[key]!r}" if isinstance(settings[key], float)
+                      else str(settings[key])]
+    box = settings.get("box")
+    if box is not None and box != DEFAULT_BOX:
+        words += ["--box", f"'{box.to_text()}'"]
+    return " ".join(words + ["--resume"])
+
+
+# ---------------------------------------------------------------------------
+# Reader
+# ---------------------------------------------------------------------------
+
+@dataclass
+class Dataset:
+    """Rows of a dataset file (see the module docstring for the columns).
+
+    Attributes
+    ----------
+    path : str
+    inputs : ndarray, shape (m, 5)
+        (xd, y_rel, theta [rad], Pb, Pt).
+    outputs : ndarray, shape (m, 4)
+        (dx, xd_next, y_rel_next, E); NaN where the step failed.
+    status : ndarray of int8, shape (m,)
+        ``exact.STATUS`` codes; NOT_COMPUTED (-1) for rows not computed yet.
+    stance : ndarray, shape (m, 6)
+        STANCE_COLUMNS; NaN unless the leg took off.
+    done : ndarray of bool, shape (m,)
+        Whether each row is computed (all True unless loaded with
+        ``include_incomplete``).
+    rows : ndarray of int, shape (m,)
+        Row numbers in the file.
+    attrs : dict
+        The file's attributes (see ``read_attrs``).
+    box : Box
+        The sampled box.
+    complete : bool
+        Whether the whole file is computed.
+    """
+    path: str
+    inputs: np.ndarray
+    outputs: np.ndarray
+    status: np.ndarray
+    stance: np.ndarray
+    done: np.ndarray
+    rows: np.ndarray
+    attrs: dict
+    box: Box
+    complete: bool
+
+    def __len__(self):
+        return self.inputs.shape[0]
+
+    @property
+    def ok(self):
+        """ndarray of bool, shape (m,): rows whose step reached the next apex."""
+        return self.status == exact.OK
+
+    def sampling_coordinates(self):
+        """(xd, v_td, theta, Pb, Pt) of the rows, shape (m, 5)."""
+        return self.box.sampling_coordinates(self.inputs)
+
+    def status_counts(self):
+        """dict name -> count over the computed rows."""
+        return _status_counts(self.status, self.done)
+
+
+def _decode_attrs(attrs):
+    """HDF5 attributes -> plain Python values (str, int, float, bool, list)."""
+    out = {}
+    for key, v in attrs.items():
+        if isinstance(v, bytes):
+            v = v.decode()
+        elif isinstance(v, np.ndarray):
+            v = [x.decode() if isinstance(x, bytes) else x for x in v.tolist()]
+        elif isinstance(v, np.generic):
+            v = v.item()
+        out[key] = v
+    if "status_names" in out:
+        out["status_names"] = {int(c): name for c, name in json.loads(out["status_names"]).items()}
+    return out
+
+
+def read_attrs(path):
+    """The attributes of a dataset file, as plain Python values.
+
+    ``status_names`` is decoded to a dict code -> name; ``box_low`` and
+    ``box_high`` are lists (theta in radians).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    dict
+    """
+    path = _readable_path(path)
+    with _open_h5(path, "r") as f:
+        _check_format(path, f)
+        return _decode_attrs(f.attrs)
+
+
+def _readable_path(path):
+    try:
+        path = Path(os.fspath(path)).expanduser()
+    except TypeError:
+        raise SurrogateHopError(f"the dataset path must be a file name, got {path!r}") from None
+    if not path.is_file():
+        what = "is a folder" if path.is_dir() else "does not exist"
+        raise SurrogateHopError(f"dataset {path} {what}; give a file written by "
+                                "'surrogate-hop dataset'")
+    return path
+
+
+def load(path, *, include_incomplete=False):
+    """Read a dataset file.
+
+    Parameters
+    ----------
+    path : str or Path
+    include_incomplete : bool
+        Return every row, with ``done`` telling which are computed (the
+        others hold NaN and status NOT_COMPUTED); by default only the rows
+        of completed chunks are returned.
+
+    Returns
+    -------
+    Dataset
+    """
+    path = _readable_path(path)
+    with _open_h5(path, "r") as f:
+        _check_format(path, f)
+        attrs = _decode_attrs(f.attrs)
+        n, chunk_size = int(attrs["n"]), int(attrs["chunk_size"])
+        chunk_done = np.asarray(f["chunk_done"][:], dtype=bool)
+        done = _row_mask(chunk_done, n, chunk_size)
+        arrays = {name: f[name][:] for name in ("inputs", "outputs", "status", "stance")}
+    rows = np.arange(n)
+    if not include_incomplete:
+        arrays = {k: v[done] for k, v in arrays.items()}
+        rows = rows[done]
+        done = done[done]
+    return Dataset(path=str(path), done=done, rows=rows, attrs=attrs,
+                   box=Box(attrs["box_low"], attrs["box_high"]),
+                   complete=bool(chunk_done.all()), **arrays)

@@ -198,6 +198,7 @@ MERIT_MARGIN_ABS = 1e-4    # ... plus this, so D < 0 survives an inexact QP
 # multiplier estimates makes the l1 merit reject full steps near the solution
 # (the Maratos effect) and the method crawl.
 MERIT_MU_RELAX = 0.5
+MERIT_RHO = 0.5             # share of the violation decrease the penalty must cover
 MERIT_ROUNDOFF = 1e2 * np.finfo(float).eps  # merit noise tolerated in Armijo
 
 # --- recovery ---------------------------------------------------------------
@@ -210,6 +211,11 @@ REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
 REGULARISATION_MIN = 1e-8   # floor of that multiple, keeps P positive definite
 
 # --- BFGS -------------------------------------------------------------------
+EIG_FLOOR = 1e-6            # smallest eigenvalue kept, relative, in exact mode
+CURVATURE_FLOOR = 1e-2      # absolute eigenvalue floor in exact mode: a proximal
+                            # term that keeps flat directions from taking huge steps
+AUGMENT_RHO0 = 1e-2         # first weight of J_E'J_E added to the exact Hessian
+AUGMENT_RHO_MAX = 1.0       # ... and the largest
 POWELL_DAMPING = 0.2        # s'r >= 0.2 s'Bs after damping (Powell 1978)
 SHANNO_SCALE_RANGE = (1e-6, 1e6)  # clamp of the first-update identity scale
 BFGS_MIN_STEP = 1e-300      # s's below this: the update is pure roundoff
@@ -352,6 +358,13 @@ class SQPSolver:
         Keep the BFGS matrix from one solve to the next (default ``True``).
     max_line_search : int, optional
         Cap on merit evaluations per line search.
+    hessian : {"bfgs", "exact"}, optional
+        ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
+        iteration ``problem.hessian(x, y_c)`` returns the dense Hessian of
+        the Lagrangian ``f + y_c' c``, which is made positive definite by
+        adding ``rho J_E' J_E`` (equality rows; it leaves the QP step
+        unchanged) and flipping any eigenvalue still negative (Newton-SQP;
+        the line search still globalises; see ``_set_exact_hessian``).
 
     Attributes
     ----------
@@ -363,8 +376,15 @@ class SQPSolver:
 
     def __init__(self, problem, *, max_iter=50, tol_opt=1e-6, tol_feas=1e-8,
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
-                 keep_hessian=True, max_line_search=MAX_LINE_SEARCH):
+                 keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
+                 hessian="bfgs"):
         n, m = int(problem.n), int(problem.m)
+        if hessian not in ("bfgs", "exact"):
+            raise SurrogateHopError(f"hessian must be 'bfgs' or 'exact', got {hessian!r}")
+        if hessian == "exact" and not callable(getattr(problem, "hessian", None)):
+            raise SurrogateHopError("hessian='exact' needs a problem.hessian(x, y_c) method")
+        self.hessian_mode = hessian
+        self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
             raise SurrogateHopError(
                 f"SQP problem needs n >= 1 variables and m >= 0 constraints, "
@@ -610,6 +630,36 @@ class SQPSolver:
         np.fill_diagonal(self._B, sigma)
         self._fresh = False
 
+    def _set_exact_hessian(self, x, y_c, jd):
+        """B = the problem's Lagrangian Hessian, made positive definite.
+
+        First ``rho J_E' J_E`` is added, J_E the rows of the equality
+        constraints: on the QP's feasible set ``J_E p = -c_E`` this adds only
+        a constant, so the step is unchanged, but it lifts the directions the
+        constraints already fix (rho grows tenfold until the spectrum is
+        positive, from AUGMENT_RHO0 to AUGMENT_RHO_MAX). Whatever curvature is
+        still negative, in the constraints' null space, is flipped and floored
+        at EIG_FLOOR relative to the largest eigenvalue.
+        """
+        H = np.asarray(self.problem.hessian(x, y_c), dtype=float)
+        H = 0.5 * (H + H.T)
+        eq = self._eq_rows
+        if eq.size:
+            Jd = self._J_dense
+            Jd[self._jac_rows, self._jac_cols] = jd
+            JtJ = Jd[eq].T @ Jd[eq]
+        rho = AUGMENT_RHO0
+        while True:
+            Ht = H + rho * JtJ if eq.size else H
+            lam, V = np.linalg.eigh(Ht)
+            floor = max(EIG_FLOOR * float(np.max(np.abs(lam))), self.curvature_floor)
+            if lam[0] >= floor or not eq.size or rho >= AUGMENT_RHO_MAX:
+                break
+            rho *= 10.0
+        lam = np.maximum(np.abs(lam), floor)
+        self._B[...] = (V * lam) @ V.T
+        self._fresh = False
+
     # -- line search and BFGS ------------------------------------------------
     def _line_search(self, x, p, phi0, slope, mu):
         """Backtracking Armijo search on the l1 merit.
@@ -723,6 +773,10 @@ class SQPSolver:
         t_start = time.perf_counter()
         n, m = self.n, self.m
         self._read_bounds()
+        if self.hessian_mode == "exact":
+            self._eq_rows = np.flatnonzero(self._cl == self._cu)
+            if not hasattr(self, "_J_dense"):
+                self._J_dense = np.zeros((m, n))
         x = np.array(x0, dtype=float).reshape(-1)
         if x.size != n or not math.isfinite(float(x.dot(x))):
             raise SurrogateHopError(f"x0 must be {n} finite numbers")
@@ -759,6 +813,8 @@ class SQPSolver:
             relax = 0
             recoveries = 0
             matrices = True
+            if self.hessian_mode == "exact":
+                self._set_exact_hessian(x, y[:m], jd)
             step = None
             while step is None and status is None:
                 code, p, yq = self._solve_qp(g, c, jd, x, RELAXATION[relax],
@@ -794,6 +850,14 @@ class SQPSolver:
                 mu_needed = ((1.0 + MERIT_MARGIN_REL)
                              * (float(abs(yq_c).max()) if m else 0.0)
                              + MERIT_MARGIN_ABS)
+                if viol > 0.0:
+                    # Nocedal & Wright (18.36): a penalty large enough that
+                    # the model's decrease of the violation outweighs the
+                    # model's increase of f along p, so steps that trade
+                    # objective for feasibility are not rejected.
+                    curv = float(p.dot(self._B.dot(p)))
+                    mu_needed = max(mu_needed, (float(g.dot(p)) + 0.5 * max(curv, 0.0))
+                                    / ((1.0 - MERIT_RHO) * viol))
                 mu = max(mu_needed, MERIT_MU_RELAX * mu
                          + (1.0 - MERIT_MU_RELAX) * mu_needed)
                 slope = float(g.dot(p)) + mu * (
@@ -821,7 +885,8 @@ class SQPSolver:
             y = yq
             jty_new = self._jt(jd_new, yq_c)
             grad_lag_new = g_new + jty_new
-            self._bfgs_update(x_new - x, grad_lag_new - (g + jty))
+            if self.hessian_mode == "bfgs":
+                self._bfgs_update(x_new - x, grad_lag_new - (g + jty))
             x, f, g, c, jd = x_new, f_new, g_new, c_new, jd_new
             # The linear model says (1 - alpha) p of this step remains.
             p_ws = (1.0 - alpha) * p

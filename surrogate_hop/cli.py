@@ -18,6 +18,66 @@ def _add_common(p):
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _cmd_run(args):
+    import json
+    import math
+    import os
+
+    from . import planner, plots
+    from .terrain import Terrain
+
+    if args.terrain_file:
+        terr = Terrain.from_json(args.terrain_file)
+        name = os.path.splitext(os.path.basename(args.terrain_file))[0]
+    else:
+        terr = Terrain.generate(args.terrain, seed=args.seed)
+        name = f"{args.terrain}-{args.seed}"
+    if args.baseline:
+        raise SurrogateHopError("--baseline (full-horizon optimisation) is not available yet")
+    out = args.out or os.path.join("runs", name)
+    os.makedirs(out, exist_ok=True)
+    bar = None
+    if not args.quiet and not args.json:
+        from tqdm import tqdm
+        bar = tqdm(total=round(terr.length, 2), unit="m", desc="hopping", file=sys.stderr,
+                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} [{elapsed}]")
+
+    def progress(x, length):
+        if bar is not None:
+            bar.n = round(min(x, length), 2)
+            bar.refresh()
+
+    result = planner.run(terr, planner=args.planner, horizon=args.horizon,
+                         surrogate=args.surrogate, leg_length=args.leg_length,
+                         progress=progress)
+    if bar is not None:
+        bar.close()
+    rec = result.to_dict()
+    with open(os.path.join(out, "run.json"), "w") as fh:
+        json.dump(rec, fh, indent=1)
+    fig = plots.run_figure(rec, os.path.join(out, "run.png"))
+    if args.json:
+        print(json.dumps(rec))
+        return 0 if result.success else 1
+    t = rec["plan_time_s"]
+    rt = rec["realtime"]
+    ms = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{1e3 * v:.2f} ms"
+    print(f"terrain      {name} (length {terr.length:g}, {len(terr.blocks)} blocks)")
+    print(f"planner      {args.planner}, horizon {args.horizon:g}")
+    print(f"result       {'success' if result.success else 'FAILED: ' + rec['status']}, "
+          f"{len(rec['steps'])} steps, distance {rec['distance']:.3f}")
+    print(f"energy       {rec['energy']:.4f}   MCOT {rec['mcot']:.4f}")
+    print(f"replan time  median {ms(t['median'])}, p99 {ms(t['p99'])}, max {ms(t['max'])}")
+    print(f"real time    leg {rt['leg_length_m']:g} m: apex-to-touchdown budget median "
+          f"{ms(rt['budget_s']['median'])}; replans over budget: {rt['missed']}")
+    checks = {}
+    for st in rec["steps"]:
+        checks[st["check"]] = checks.get(st["check"], 0) + 1
+    print(f"exact checks {', '.join(f'{k} {v}' for k, v in sorted(checks.items())) or 'none'}")
+    print(f"wrote        {os.path.join(out, 'run.json')}, {fig}")
+    return 0 if result.success else 1
+
+
 def _cmd_dataset(args):
     from . import dataset
 
@@ -63,6 +123,30 @@ def build_parser():
                     "surrogates, SQP on OSQP.")
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser(
+        "run", help="traverse a terrain with the receding-horizon planner (the main job)",
+        description="Traverse a terrain with the receding-horizon planner: at every apex plan "
+                    "the preview (every admissible number of steps, SQP on OSQP over the step "
+                    "model), check the first step on the exact map, execute it on the exact "
+                    "map, replan. Prints a summary and writes run.json and run.png.")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--terrain", choices=("stones", "stairs", "mixed", "flat"), default="mixed",
+                     help="generated terrain kind (default mixed)")
+    src.add_argument("--terrain-file", help="terrain JSON {blocks: [[x_left, x_right, height]...], length}")
+    p.add_argument("--seed", type=int, default=0, help="terrain seed (default 0)")
+    p.add_argument("--planner", choices=("surrogate", "exact"), default="surrogate",
+                   help="step model inside the planner (the plant is always the exact map)")
+    p.add_argument("--horizon", type=float, default=4.0, help="preview distance (default 4)")
+    p.add_argument("--baseline", action="store_true",
+                   help="full-horizon optimisation instead of receding horizon (not available yet)")
+    p.add_argument("--surrogate", help="surrogate file (default: the shipped one)")
+    p.add_argument("--leg-length", type=float, default=1.0,
+                   help="leg length in metres, for the real-time budget (default 1)")
+    p.add_argument("--out", help="output folder (default ./runs/<terrain>-<seed>)")
+    p.add_argument("--json", action="store_true", help="print the run record as JSON instead of the summary")
+    _add_common(p)
+    p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser(
         "dataset", help="sample the exact step map into an HDF5 dataset",

@@ -101,7 +101,8 @@ regularised retry as a failed QP, then the status ``"line_search_failed"``.
 A step with ``D >= 0`` (possible only through QP inexactness or the
 ``theta = 0`` relaxation) is not searched but counts as a failed search, since
 accepting tiny steps within rounding noise would stall the method.
-No second-order correction is made.
+When the full step fails the Armijo test, one second-order correction is
+tried before backtracking (the Maratos effect; ``_second_order_correction``).
 
 Convergence
 -----------
@@ -212,7 +213,7 @@ REGULARISATION_MIN = 1e-8   # floor of that multiple, keeps P positive definite
 
 # --- BFGS -------------------------------------------------------------------
 EIG_FLOOR = 1e-6            # smallest eigenvalue kept, relative, in exact mode
-CURVATURE_FLOOR = 1e-2      # absolute eigenvalue floor in exact mode: a proximal
+CURVATURE_FLOOR = 1e-8      # absolute eigenvalue floor in exact mode: a proximal
                             # term that keeps flat directions from taking huge steps
 AUGMENT_RHO0 = 1e-2         # first weight of J_E'J_E added to the exact Hessian
 AUGMENT_RHO_MAX = 1.0       # ... and the largest
@@ -384,6 +385,8 @@ class SQPSolver:
         if hessian == "exact" and not callable(getattr(problem, "hessian", None)):
             raise SurrogateHopError("hessian='exact' needs a problem.hessian(x, y_c) method")
         self.hessian_mode = hessian
+        self.second_order_correction = True
+        self.soc_accepted = 0   # second-order corrections that were taken
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
             raise SurrogateHopError(
@@ -622,6 +625,32 @@ class SQPSolver:
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
+    def _second_order_correction(self, x, p, c_trial, phi0, decrease, noise, mu):
+        """Try the full step corrected for the constraints' curvature.
+
+        Near a solution the l1 merit can reject full SQP steps that are
+        excellent (the Maratos effect): the linearisation misses the
+        constraints' second-order change. The correction re-solves the QP
+        with the constraint values c(x + p) - J p in place of c(x) (same B,
+        same J, so only the vectors change) and tries x + p_soc once
+        (Nocedal & Wright, Sec. 18.3).
+        """
+        g, c, jd, yq = self._soc_data
+        c_soc = c_trial - self._jp(jd, p)
+        code, p2, _ = self._solve_qp(g, c_soc, jd, x, 1.0, False, p, yq)
+        if code != _QP_OK:
+            return None
+        xt = x + p2
+        np.minimum(np.maximum(xt, self._xl, out=xt), self._xu, out=xt)
+        out = self._evaluate(xt)
+        if out is None:
+            return None
+        viol = self._violation_l1(out[2])
+        if out[0] + mu * viol <= phi0 + decrease + noise:
+            self.soc_accepted += 1
+            return 1.0, xt, out, viol
+        return None
+
     def _regularise(self, level):
         """Replace B by a growing multiple of I: a steepest-descent-like step."""
         sigma = max(float(np.max(np.diag(self._B))), REGULARISATION_MIN)
@@ -683,6 +712,10 @@ class SQPSolver:
             phit = out[0] + mu * viol
             if phit <= phi0 + alpha * decrease + noise:
                 return alpha, xt, out, viol
+            if alpha == 1.0 and self.second_order_correction:
+                soc = self._second_order_correction(x, p, out[2], phi0, decrease, noise, mu)
+                if soc is not None:
+                    return soc
             # Minimiser of the quadratic through phi0, slope and phit.
             curvature = phit - phi0 - alpha * slope
             if slope < 0.0 and curvature > 0.0:
@@ -864,6 +897,7 @@ class SQPSolver:
                     self._violation_l1(c + self._jp(jd, p)) - viol)
                 # A step that the linear model says cannot lower the merit is
                 # not searched: tiny accepted steps would stall the method.
+                self._soc_data = (g, c, jd, yq)
                 step = (self._line_search(x, p, f + mu * viol, slope, mu)
                         if slope < 0.0 else None)
                 if step is None:

@@ -1,0 +1,15 @@
+"""Receding-horizon planning (MODEL.md, "The receding-horizon problem").
+
+- ``nlp.py``       the NLP for fixed N: variables, constraint pieces, cost,
+                   derivatives, stacked into one SQP problem;
+- ``sqp.py``       SQP on OSQP (fixed sparsity, warm starts, l1 merit);
+- ``regions.py``   the multi-start over safe-region sequences;
+- ``horizon.py``   one replan: every N, every start, cheapest wins;
+- ``check.py``     the exact-map check (and repair) of the step to execute;
+- ``model.py``     the step models: surrogate and exact map;
+- ``receding.py``  the loop over apexes and the run record.
+"""
+from .nlp import Limits
+from .receding import RunResult, run
+
+__all__ = ["Limits", "RunResult", "run"]

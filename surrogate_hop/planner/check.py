@@ -1,0 +1,99 @@
+"""The exact-map check of a planned step, and its repair.
+
+Before a step is executed its controls are run on the exact map over the
+real blocks. The step passes when the exact map succeeds, the foothold is
+safe (on a block top, outside the edge margins), and the next apex is the
+planned one to within CHECK_TOLERANCE. A step that fails only the last test
+is repaired by Newton corrections of its controls on the exact map toward
+the planned apex; a step whose foothold is unsafe is never executed.
+"""
+import numpy as np
+
+from .. import exact
+
+CHECK_TOLERANCE = 1e-2     # next apex may differ from the plan by this (inf-norm)
+FINAL_TOLERANCE = 1e-3     # ... and on the final step, speed and height by this
+FOOTHOLD_TOLERANCE = 1e-3  # a foothold this close to a safe interval is safe
+NEWTON_ITERATIONS = 4
+NEWTON_TOL = 1e-9
+FD_STEP = 1e-7
+
+
+def foothold_is_safe(terr, x_c):
+    safe = terr.safe_intervals()
+    if not np.isfinite(x_c) or safe.shape[0] == 0:
+        return False
+    gap = np.maximum(safe[:, 0] - x_c, x_c - safe[:, 1])
+    return bool(np.min(gap) <= FOOTHOLD_TOLERANCE)
+
+
+def deviation(res, z1, final):
+    """Inf-norm gap between the exact next apex and the plan (scaled on the
+    final step, whose speed and height must meet the goal more tightly)."""
+    if not res.success:
+        return np.inf
+    gap = np.abs(res.next_apex - z1)
+    if final:
+        return max(gap[0] / CHECK_TOLERANCE, gap[1] / FINAL_TOLERANCE, gap[2] / FINAL_TOLERANCE)
+    return gap.max() / CHECK_TOLERANCE
+
+
+def check_step(z0, u0, z1, terr, limits, beta=exact.BETA, final=False):
+    """Run a planned step on the exact map; repair it if it misses the plan.
+
+    Returns
+    -------
+    result : exact.StepResult
+        The step to execute (exact values), or the failing one.
+    check : str
+        "ok", "repaired" (Newton corrections made it pass), "deviates" (safe,
+        but still off the plan after repair: executed, the next replan starts
+        from where it really lands), "unsafe_foothold" or an exact-map status
+        name (not executable).
+    evaluations : int
+        Exact steps spent.
+    """
+    u = np.asarray(u0, dtype=float).copy()
+    res = exact.step(z0, u, terr, beta)
+    evals = 1
+    if res.success and not foothold_is_safe(terr, res.foothold[0]):
+        return res, "unsafe_foothold", evals
+    if res.success and deviation(res, z1, final) <= 1.0:
+        return res, "ok", evals
+    lo = np.array([limits.theta[0], limits.Pb[0], limits.Pt[0]])
+    hi = np.array([limits.theta[1], limits.Pb[1], limits.Pt[1]])
+    best, best_dev = (res if res.success else None), deviation(res, z1, final)
+    for _ in range(NEWTON_ITERATIONS):
+        if not res.success:
+            break
+        r = res.next_apex - z1
+        if np.max(np.abs(r)) < NEWTON_TOL:
+            break
+        Jm = np.empty((3, 3))
+        for k in range(3):
+            du = np.zeros(3)
+            du[k] = FD_STEP
+            rk = exact.step(z0, u + du, terr, beta)
+            evals += 1
+            if not rk.success:
+                return _finish(best, best_dev, terr, evals, res)
+            Jm[:, k] = (rk.next_apex - res.next_apex) / FD_STEP
+        try:
+            step = np.linalg.solve(Jm, -r)
+        except np.linalg.LinAlgError:
+            break
+        u = np.clip(u + step, lo, hi)
+        res = exact.step(z0, u, terr, beta)
+        evals += 1
+        dev = deviation(res, z1, final)
+        if res.success and foothold_is_safe(terr, res.foothold[0]) and dev < best_dev:
+            best, best_dev = res, dev
+    return _finish(best, best_dev, terr, evals, res)
+
+
+def _finish(best, best_dev, terr, evals, last):
+    if best is None:
+        return last, last.status_name if not last.success else "unsafe_foothold", evals
+    if not foothold_is_safe(terr, best.foothold[0]):
+        return best, "unsafe_foothold", evals
+    return best, ("repaired" if best_dev <= 1.0 else "deviates"), evals

@@ -1,0 +1,170 @@
+"""One replan: solve the horizon NLP for every admissible N and every
+safe-region start, and keep the cheapest solution.
+
+The QP structure is set up once per (N, terminal kind) and reused for the
+whole run (``HorizonNLP`` + ``SQPSolver``); the previous plan, shifted by
+one step, warm-starts the start of the sequence it belongs to.
+"""
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import regions
+from .nlp import FINAL, NV, RECEDING, HorizonNLP, X, XC, XD, Y
+from .sqp import SQPSolver
+
+FEASIBLE_TOL = 1e-5   # max constraint violation of a solution the planner may use
+SQP_MAX_ITER = 80
+SQP_TOL_OPT = 1e-6
+SQP_TOL_FEAS = 1e-9
+# A receding plan is free at its far end, and energy per distance falls with
+# speed, so unconstrained previews let the hopper speed up step after step
+# until the paper's final condition (back to the start speed within one
+# preview) is out of reach. The last apex of every preview is kept within
+# this band of the goal speed.
+TERMINAL_SPEED_BAND = 0.25
+ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2)
+SQP_HESSIAN = "exact"  # Newton-SQP on the model's second derivatives (see nlp.py)
+
+
+@dataclass
+class Candidate:
+    """A solved start: the plan and how the solve went."""
+    N: int
+    terminal: str
+    sequence: tuple
+    w: np.ndarray
+    f: float
+    status: str
+    iterations: int
+    max_violation: float
+    warm: bool
+
+    @property
+    def usable(self):
+        return self.max_violation <= FEASIBLE_TOL and np.isfinite(self.f)
+
+
+@dataclass
+class Plan:
+    """The outcome of one replan: usable candidates, cheapest first."""
+    candidates: list
+    solves: int = 0
+    iterations: int = 0
+    time_s: float = 0.0
+    tried: list = field(default_factory=list)
+
+    @property
+    def best(self):
+        return self.candidates[0] if self.candidates else None
+
+
+class HorizonPlanner:
+    """Solves the receding-horizon problem at an apex (MODEL.md).
+
+    Parameters
+    ----------
+    model : SurrogateModel or ExactModel
+    limits : nlp.Limits
+    horizon : float
+        Preview distance d.
+    """
+
+    def __init__(self, model, limits, horizon):
+        self.model, self.limits, self.horizon = model, limits, float(horizon)
+        self._solvers = {}
+        self.previous = None  # the candidate executed last time
+
+    def solver(self, N, terminal):
+        key = (N, terminal)
+        if key not in self._solvers:
+            nlp = HorizonNLP(N, self.model, self.limits, terminal)
+            self._solvers[key] = (nlp, SQPSolver(nlp, max_iter=SQP_MAX_ITER, tol_opt=SQP_TOL_OPT,
+                                                 tol_feas=SQP_TOL_FEAS, hessian=SQP_HESSIAN))
+        return self._solvers[key]
+
+    def problems(self, z0, length, goal):
+        """(terminal, target, [N ...]) for the apex z0 on a terrain of ``length``."""
+        x0 = z0[0]
+        if x0 + self.horizon < length:
+            band = (goal[0] - TERMINAL_SPEED_BAND, goal[0] + TERMINAL_SPEED_BAND)
+            return (RECEDING, {"x": x0 + self.horizon, "xd_band": band},
+                    self.limits.steps_for(self.horizon))
+        remaining = max(length - x0, 1e-3)
+        d_min, d_max = self.limits.step_length
+        lo = max(1, int(np.ceil(remaining / d_max - 1e-9)))
+        hi = max(lo, int(np.floor((remaining + 0.5 * d_min) / d_min)))
+        # aim past D by more than the exact check's tolerance, so that a step
+        # that passes the check has really arrived
+        target = {"x": length + ARRIVAL_MARGIN, "xd": goal[0], "y": goal[1]}
+        return FINAL, target, list(range(lo, min(hi, lo + 2) + 1))
+
+    def _shifted(self, N, terminal, target):
+        """The previous plan moved on by one step, as a start for N steps."""
+        prev = self.previous
+        if prev is None:
+            return None
+        W = prev.w.reshape(prev.N, NV)[1:]
+        if W.shape[0] == 0:
+            return None
+        if W.shape[0] == N - 1:
+            last = W[-1].copy()
+            step = W[-1, X] - (W[-2, X] if W.shape[0] > 1 else W[-1, X] - 1.3)
+            last[X] += step
+            last[XC] += step
+            W = np.vstack([W, last])
+        if W.shape[0] != N:
+            return None
+        W = W.copy()
+        if terminal == RECEDING:
+            W[-1, X] = target["x"]
+        else:
+            W[-1, X] = max(W[-1, X], target["x"])
+            W[-1, XD], W[-1, Y] = target["xd"], target["y"]
+        return W.reshape(-1)
+
+    def plan(self, z0, view, length, goal):
+        """Solve every start for every N and return the usable candidates."""
+        t0 = time.perf_counter()
+        z0 = np.asarray(z0, dtype=float)
+        terminal, target, Ns = self.problems(z0, length, goal)
+        v_range = (self.model.domain_low[1], self.model.domain_high[1])
+        plan = Plan(candidates=[])
+        final_state = (goal[0], goal[1]) if terminal == FINAL else None
+        for N in Ns:
+            seqs = regions.sequences(z0, view, N, target["x"], self.limits, v_range,
+                                     final=terminal == FINAL)
+            if not seqs:
+                continue
+            starts = {seq: (regions.cold_start(z0, view, N, target["x"], r, v_range, final_state), False)
+                      for seq, r in seqs}
+            w_shift = self._shifted(N, terminal, target)
+            if w_shift is not None:
+                seq = regions.sequence_of(view, w_shift.reshape(N, NV)[:, XC])
+                if seq in starts:
+                    starts[seq] = (w_shift, True)
+            nlp, solver = self.solver(N, terminal)
+            # warm start first: its solution is the usual winner
+            for seq, (w_start, warm) in sorted(starts.items(), key=lambda kv: not kv[1][1]):
+                boxes = regions.foothold_boxes(view, seq)
+                nlp.set_problem(z0, view, target, boxes)
+                w_start = np.clip(w_start, nlp.xl, nlp.xu)
+                if not warm:
+                    solver.reset_hessian()
+                res = solver.solve(w_start)
+                plan.solves += 1
+                plan.iterations += res.iterations
+                cand = Candidate(N, terminal, seq, res.x.copy(), float(res.f), res.status,
+                                 res.iterations, float(res.max_violation), warm)
+                plan.tried.append(cand)
+                if cand.usable:
+                    plan.candidates.append(cand)
+        plan.candidates.sort(key=lambda c: c.f)
+        plan.time_s = time.perf_counter() - t0
+        return plan
+
+    def unpack(self, cand, z0):
+        """Controls (N,3), footholds (N,), apexes (N+1,3) of a candidate."""
+        W = cand.w.reshape(cand.N, NV)
+        return W[:, 0:3].copy(), W[:, XC].copy(), np.vstack([z0, W[:, X:Y + 1]])

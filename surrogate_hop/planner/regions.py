@@ -1,0 +1,147 @@
+"""Multi-start over safe-region sequences: the planner's answer to the
+non-convex terrain cost.
+
+The terrain cost C(x_c) of the paper is smooth but has one valley per safe
+foothold interval, so a local method converges to whichever valley its
+start lies in. Rather than a mixed-integer program, the planner enumerates
+the few sequences of safe intervals the N footholds of the preview can
+visit (interval arithmetic on reachability and foothold spacing prunes the
+rest), starts one SQP in each, confines each foothold to the block top
+under its interval (the cost then does the paper's job of pushing it out of
+the edge margins), and keeps the cheapest converged solution.
+"""
+import numpy as np
+
+from .nlp import NV, PB, PT, THETA, V, X, XC, XD, Y
+
+# Loose kinematic envelopes used only to prune sequences (not constraints).
+FOOT_SPACING = (0.6, 2.8)     # distance between consecutive footholds
+LAST_FOOT_TO_APEX = (0.2, 1.6)  # final apex ahead of the last foothold
+MAX_SEQUENCES = 12            # starts per N at most (the nearest-first ones)
+DEFAULT_CONTROLS = (np.radians(15.0), 1.0, 1.0)  # theta, Pb, Pt of a cold start
+
+
+def block_tops_of(view, intervals):
+    """Block top [x_left, x_right] under each safe interval."""
+    blocks = view.blocks
+    tops = np.empty((intervals.shape[0], 3))
+    for k, (a, b) in enumerate(intervals):
+        j = int(np.searchsorted(blocks[:, 0], 0.5 * (a + b), side="right") - 1)
+        tops[k] = blocks[j]
+    return tops
+
+
+def first_foothold_range(z0, height, limits, v_range):
+    """Where the first foot can land on a top at ``height``, from apex z0."""
+    x0, xd0, y0 = z0
+    th = np.linspace(limits.theta[0], limits.theta[1], 7)
+    drop = y0 - height - np.cos(th)
+    ok = drop > 0.5 * v_range[0] ** 2
+    if not ok.any():
+        return None
+    v = np.sqrt(2 * np.minimum(drop[ok], 0.5 * v_range[1] ** 2))
+    reach = x0 + xd0 * v + np.sin(th[ok])
+    return reach.min() - 0.05, reach.max() + 0.05
+
+
+def sequences(z0, view, N, x_end, limits, v_range, final=False):
+    """Sequences of safe intervals for N footholds, with their feasible ranges.
+
+    Returns
+    -------
+    list of (tuple of int, ndarray (N, 2))
+        Interval indices (nondecreasing) and the range each foothold may
+        take within its interval, after forward and backward pruning.
+    """
+    safe = view.safe_intervals()
+    if safe.shape[0] == 0:
+        return []
+    tops = block_tops_of(view, safe)
+    found = []
+
+    def extend(seq, ranges):
+        i = len(seq)
+        if i == N:
+            lo, hi = ranges[-1]
+            if final:
+                ok = hi >= x_end - LAST_FOOT_TO_APEX[1]
+            else:
+                ok = hi >= x_end - LAST_FOOT_TO_APEX[1] and lo <= x_end - LAST_FOOT_TO_APEX[0]
+            if ok:
+                found.append((tuple(seq), np.array(ranges)))
+            return
+        start = seq[-1] if seq else 0
+        for k in range(start, safe.shape[0]):
+            a, b = safe[k]
+            if i == 0:
+                reach = first_foothold_range(z0, tops[k, 2], limits, v_range)
+                if reach is None:
+                    continue
+                lo, hi = max(a, reach[0]), min(b, reach[1])
+            else:
+                plo, phi = ranges[-1]
+                lo, hi = max(a, plo + FOOT_SPACING[0]), min(b, phi + FOOT_SPACING[1])
+            if not final:
+                hi = min(hi, x_end - LAST_FOOT_TO_APEX[0])
+            if lo <= hi:
+                extend(seq + [k], ranges + [(lo, hi)])
+            if a > (ranges[-1][1] + FOOT_SPACING[1] if ranges else np.inf):
+                break
+
+    extend([], [])
+    pruned = []
+    for seq, ranges in found:
+        r = ranges.copy()
+        for i in range(N - 2, -1, -1):  # backward pass: room for the next foothold
+            r[i, 0] = max(r[i, 0], r[i + 1, 0] - FOOT_SPACING[1])
+            r[i, 1] = min(r[i, 1], r[i + 1, 1] - FOOT_SPACING[0])
+        if np.all(r[:, 0] <= r[:, 1]):
+            pruned.append((seq, r))
+    pruned.sort(key=lambda s: s[0])
+    return pruned[:MAX_SEQUENCES]
+
+
+def cold_start(z0, view, N, x_end, ranges, v_range, final_state=None):
+    """A rough start for one sequence: evenly spread footholds inside their
+    ranges, apexes between footholds, apex heights above the tops as now."""
+    x0, xd0, y0 = z0
+    h0 = float(view.smooth_height(x0 + 0.5))  # roughly the top under the first foot
+    ideal = x0 + (np.arange(N) + 0.5) * (x_end - x0) / N
+    feet = np.clip(ideal, ranges[:, 0], ranges[:, 1])
+    for i in range(1, N):  # keep the spacing envelope after clipping
+        feet[i] = np.clip(max(feet[i], feet[i - 1] + 1.0), ranges[i, 0], ranges[i, 1])
+    apex_x = np.empty(N)
+    apex_x[:-1] = 0.5 * (feet[:-1] + feet[1:])
+    apex_x[-1] = max(x_end, feet[-1] + 0.6)
+    heights = view.smooth_height(feet)
+    w = np.empty(N * NV)
+    W = w.reshape(N, NV)
+    W[:, THETA], W[:, PB], W[:, PT] = DEFAULT_CONTROLS
+    W[:, XC] = feet
+    W[:, X] = apex_x
+    W[:, XD] = xd0
+    W[:, Y] = heights + (y0 - h0)
+    if final_state is not None:
+        W[-1, XD], W[-1, Y] = final_state
+    y_before = np.concatenate([[y0], W[:-1, Y]])
+    drop = y_before - heights - np.cos(W[:, THETA])
+    W[:, V] = np.clip(np.sqrt(2 * np.maximum(drop, 0.0)), v_range[0], v_range[1])
+    return w
+
+
+def foothold_boxes(view, seq):
+    """Bounds for each foothold: the block top under its safe interval."""
+    tops = block_tops_of(view, view.safe_intervals()[list(seq)])
+    return tops[:, :2].copy()
+
+
+def sequence_of(view, footholds):
+    """Indices of the safe intervals holding ``footholds`` (None if any is not in one)."""
+    safe = view.safe_intervals()
+    out = []
+    for x in footholds:
+        k = int(np.searchsorted(safe[:, 0], x, side="right") - 1)
+        if k < 0 or x > safe[k, 1] + 1e-6:
+            return None
+        out.append(k)
+    return tuple(out)

@@ -1,0 +1,62 @@
+"""Figures in the style of the paper's Figs. 4-7: terrain with ditches and
+forbidden margins, hip path and footholds, and per-step apex speed, apex
+total energy, leg angle and the braking and thrust forces."""
+import numpy as np
+
+from . import exact
+from .terrain import EDGE_MARGIN
+
+
+def run_figure(result, path):
+    """Draw a run record (``RunResult.to_dict()``) to ``path`` (PNG/PDF)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rec = result if isinstance(result, dict) else result.to_dict()
+    blocks = np.array(rec["terrain"]["blocks"])
+    steps = rec["steps"]
+    fig = plt.figure(figsize=(10, 9))
+    gs = fig.add_gridspec(5, 1, height_ratios=[2.2, 1, 1, 1, 1], hspace=0.45)
+    ax = fig.add_subplot(gs[0])
+    floor = min(blocks[:, 2].min(), 0.0) - 0.3
+    for xl, xr, h in blocks:
+        ax.fill_between([xl, xr], [floor, floor], [h, h], color="0.7", lw=0)
+        for edge in (xl, xr):  # the forbidden margins beside every edge
+            lo, hi = (edge, edge + EDGE_MARGIN) if edge == xl else (edge - EDGE_MARGIN, edge)
+            ax.plot([lo, hi], [h, h], color="tab:red", ls="--", lw=1.5)
+    for s in steps:
+        try:
+            tr = exact.step_trajectory(s["apex"], s["control"], blocks)
+            ax.plot(tr["x"], tr["y"], color="k", lw=1)
+        except Exception:  # a failed step has no trajectory to draw
+            pass
+    feet = np.array([s["foothold"] for s in steps]) if steps else np.empty((0, 2))
+    if feet.size:
+        ax.plot(feet[:, 0], feet[:, 1], "o", color="saddlebrown", ms=5, label="footholds")
+    ax.set_ylabel("y")
+    ax.set_title(f"{rec['planner']} planner, horizon {rec['horizon']}: "
+                 f"{len(steps)} steps, MCOT {rec['mcot']:.4f}, "
+                 f"{'success' if rec['success'] else rec['status']}")
+    ax.set_aspect("equal", adjustable="datalim")
+    k = np.arange(1, len(steps) + 1)
+    apex = np.array([s["apex"] for s in steps]) if steps else np.empty((0, 3))
+    ctrl = np.array([s["control"] for s in steps]) if steps else np.empty((0, 3))
+    panels = [
+        ("apex speed", [(apex[:, 1] if steps else [], "k", None)]),
+        ("apex energy", [(0.5 * apex[:, 1] ** 2 + apex[:, 2] if steps else [], "k", None)]),
+        ("leg angle [deg]", [(np.degrees(ctrl[:, 0]) if steps else [], "k", None)]),
+        ("force", [(ctrl[:, 1] if steps else [], "tab:blue", "braking Pb"),
+                   (ctrl[:, 2] if steps else [], "tab:orange", "thrust Pt")]),
+    ]
+    for row, (label, series) in enumerate(panels, start=1):
+        a = fig.add_subplot(gs[row])
+        for values, color, name in series:
+            a.plot(k, values, "o-", color=color, ms=3, label=name)
+        a.set_ylabel(label)
+        if any(name for _, _, name in series):
+            a.legend(loc="upper right", fontsize=8)
+    a.set_xlabel("step")
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path

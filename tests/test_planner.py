@@ -1,0 +1,113 @@
+"""The horizon NLP's derivatives, the Newton-SQP on it, and whole runs with
+the exact-map planner (the surrogate planner is exercised where the shipped
+surrogate exists)."""
+import numpy as np
+import pytest
+
+from surrogate_hop.planner import regions
+from surrogate_hop.planner.check import foothold_is_safe
+from surrogate_hop.planner.model import ExactModel
+from surrogate_hop.planner.nlp import FINAL, RECEDING, HorizonNLP, Limits
+from surrogate_hop.planner.receding import run
+from surrogate_hop.planner.sqp import SQPSolver
+from surrogate_hop.terrain import Terrain
+
+LIM = Limits()
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ExactModel()
+
+
+def nlp_at(model, terminal, N=3):
+    terr = Terrain.stairs(0)
+    z0 = np.array([0.0, 1.1, 1.2])
+    view = terr.crop(0.0, 4.0)
+    v_range = (model.domain_low[1], model.domain_high[1])
+    seq, r = regions.sequences(z0, view, N, 4.0, LIM, v_range)[0]
+    nlp = HorizonNLP(N, model, LIM, terminal=terminal)
+    nlp.set_problem(z0, view, {"x": 4.0, "xd": 1.1, "y": 1.2}, regions.foothold_boxes(view, seq))
+    w = regions.cold_start(z0, view, N, 4.0, r, v_range) + 0.01
+    return nlp, w
+
+
+@pytest.mark.parametrize("terminal", [RECEDING, FINAL])
+def test_nlp_derivatives_match_finite_differences(model, terminal):
+    nlp, w = nlp_at(model, terminal)
+    f, g, c, jd = nlp.evaluate(w)
+    g, c, jd = g.copy(), c.copy(), jd.copy()
+    J = np.zeros((nlp.m, nlp.n))
+    J[nlp.jac_rows, nlp.jac_cols] = jd
+    y = np.random.default_rng(1).normal(size=nlp.m)
+    H = nlp.hessian(w, y).copy()
+
+    def grad_lagrangian(x):
+        _, gx, _, jx = nlp.evaluate(x)
+        Jx = np.zeros((nlp.m, nlp.n))
+        Jx[nlp.jac_rows, nlp.jac_cols] = jx
+        return gx + Jx.T @ y
+
+    for k in range(nlp.n):
+        e = 1e-6
+        wp, wm = w.copy(), w.copy()
+        wp[k] += e
+        wm[k] -= e
+        fp, _, cp, _ = nlp.evaluate(wp)
+        cp = cp.copy()
+        fm, _, cm, _ = nlp.evaluate(wm)
+        np.testing.assert_allclose((cp - cm) / (2 * e), J[:, k], atol=1e-6)
+        assert (fp - fm) / (2 * e) == pytest.approx(g[k], abs=1e-6)
+        e = 1e-5
+        wp, wm = w.copy(), w.copy()
+        wp[k] += e
+        wm[k] -= e
+        np.testing.assert_allclose((grad_lagrangian(wp) - grad_lagrangian(wm)) / (2 * e),
+                                   H[:, k], atol=2e-3 * max(1.0, np.abs(H).max()))
+
+
+def test_newton_sqp_solves_a_cold_start(model):
+    nlp, w = nlp_at(model, RECEDING)
+    solver = SQPSolver(nlp, max_iter=60, tol_opt=1e-6, tol_feas=1e-9, hessian="exact")
+    res = solver.solve(np.clip(w, nlp.xl, nlp.xu))
+    assert res.success, res.status
+    assert res.iterations <= 40                       # budget, not a timing
+    f, g, c, _ = nlp.evaluate(res.x)
+    assert np.all(c >= nlp.cl - 1e-8) and np.all(c <= nlp.cu + 1e-8)
+    assert np.all(res.x >= nlp.xl) and np.all(res.x <= nlp.xu)
+
+
+def test_flat_run_with_exact_planner(model):
+    terr = Terrain.flat()
+    res = run(terr, planner=model, horizon=4.0)
+    rec = res.to_dict()
+    assert res.success, rec["status"]
+    assert rec["distance"] >= terr.length
+    for s in rec["steps"]:
+        assert s["check"] in ("ok", "repaired")
+        assert foothold_is_safe(terr, s["foothold"][0])
+        assert s["foothold"][1] == 0.0
+    last = rec["steps"][-1]["next_apex"]
+    assert last[0] >= terr.length
+    assert abs(last[1] - 1.1) <= 1e-3 and abs(last[2] - 1.2) <= 1e-3
+    # the record of API.md
+    for key in ("success", "status", "planner", "horizon", "terrain", "start", "steps",
+                "distance", "energy", "mcot", "plan_time_s"):
+        assert key in rec
+    for key in ("apex", "control", "foothold", "energy", "next_apex", "plan_steps",
+                "plan_time_s", "check"):
+        assert key in rec["steps"][0]
+    # energy bookkeeping: the record's energy is the sum of the steps'
+    assert rec["energy"] == pytest.approx(sum(s["energy"] for s in rec["steps"]))
+    assert rec["mcot"] == pytest.approx(rec["energy"] / rec["distance"])
+
+
+def test_planner_reads_only_its_preview(model):
+    """Two terrains equal on the first preview window, different beyond it,
+    give the same first plan."""
+    a = Terrain.flat()
+    b = Terrain([[0.0, 6.0, 0.0], [7.0, 22.0, 0.0]])
+    ra = run(a, planner=model, horizon=4.0, max_steps=1)
+    rb = run(b, planner=model, horizon=4.0, max_steps=1)
+    np.testing.assert_array_equal(ra.steps[0]["control"], rb.steps[0]["control"])
+    np.testing.assert_array_equal(ra.steps[0]["next_apex"], rb.steps[0]["next_apex"])

@@ -23,7 +23,7 @@ SQP_TOL_FEAS = 1e-9
 # until the paper's final condition (back to the start speed within one
 # preview) is out of reach. The last apex of every preview is kept within
 # this band of the goal speed.
-TERMINAL_SPEED_BAND = 0.25
+TERMINAL_SPEED_BAND = 0.4
 ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2)
 SQP_HESSIAN = "exact"  # Newton-SQP on the model's second derivatives (see nlp.py)
 
@@ -147,8 +147,8 @@ class HorizonPlanner:
             nlp, solver = self.solver(N, terminal)
             # warm start first: its solution is the usual winner
             for seq, (w_start, warm) in sorted(starts.items(), key=lambda kv: not kv[1][1]):
-                boxes = regions.foothold_boxes(view, seq)
-                nlp.set_problem(z0, view, target, boxes)
+                nlp.set_problem(z0, view, target, regions.foothold_boxes(view, seq),
+                                regions.clearances(view, seq))
                 w_start = np.clip(w_start, nlp.xl, nlp.xu)
                 if not warm:
                     solver.reset_hessian()

@@ -109,19 +109,25 @@ class ExactModel:
         """Q here is S (sampling coordinates); see the module docstring."""
         n = Q.shape[0]
         h = FD_STEP * np.maximum(1.0, np.abs(Q))
-        # rows: centre, then +h and -h for each of the 5 inputs
+        # rows: centre, then +h and -h for each of the 5 inputs; at a force
+        # bound (Pb or Pt = 0, where -h is not a valid input) the stencil
+        # moves forward to (Q, Q + h): first order, error ~1e-6
+        lo = np.zeros_like(Q)
+        lo[:, 3:] = np.where(Q[:, 3:] - h[:, 3:] < 0.0, 0.0, h[:, 3:])
+        lo[:, :3] = h[:, :3]
         Qs = np.repeat(Q[:, None, :], 11, axis=1)
         for k in range(5):
             Qs[:, 1 + 2 * k, k] += h[:, k]
-            Qs[:, 2 + 2 * k, k] -= h[:, k]
+            Qs[:, 2 + 2 * k, k] -= lo[:, k]
         Yall, Gall = self._outputs(self._full(Qs.reshape(-1, 5)))
         Yall = Yall.reshape(n, 11, 4)
         Gall = Gall.reshape(n, 11, 3)
         Y[:] = Yall[:, 0]
         G[:] = Gall[:, 0]
         for k in range(5):
-            J[:, :, k] = (Yall[:, 1 + 2 * k] - Yall[:, 2 + 2 * k]) / (2 * h[:, k, None])
-            JG[:, :, k] = (Gall[:, 1 + 2 * k] - Gall[:, 2 + 2 * k]) / (2 * h[:, k, None])
+            span = (h[:, k] + lo[:, k])[:, None]
+            J[:, :, k] = (Yall[:, 1 + 2 * k] - Yall[:, 2 + 2 * k]) / span
+            JG[:, :, k] = (Gall[:, 1 + 2 * k] - Gall[:, 2 + 2 * k]) / span
         self._invalidate(Y, J, G, JG)
 
     @staticmethod
@@ -175,7 +181,11 @@ def _exact_hessians(model, Q):
                 d[k] += sk * h
                 pts.append(d)
     pts = np.array(pts)                      # (60, 5): j == k gives +-2h and 0
-    Qs = (Q[:, None, :] + pts[None]).reshape(-1, 5)
+    # forces within 2h of their bound 0: centre the stencil at 2h instead
+    # (the curvature there is that of the map just inside its domain)
+    Qc = Q.copy()
+    Qc[:, 3:] = np.maximum(Qc[:, 3:], 2 * h)
+    Qs = (Qc[:, None, :] + pts[None]).reshape(-1, 5)
     Yall, Gall = model._outputs(model._full(Qs))
     Yall = Yall.reshape(n, -1, 4)
     Gall = Gall.reshape(n, -1, 3)

@@ -21,10 +21,18 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
 - foothold      x_ci - x_i - xd_i v_i - sin theta_i = 0 (t_td = v_i);
 - touchdown     y_i - h(x_ci) - cos theta_i - v_i^2 / 2 = 0;
 - step length   D_min <= x_{i+1} - x_i <= D_max;
+- clearance     where a higher block precedes the foothold's block (a stair
+                down, or a ditch after a higher stone), the falling foot must
+                pass above it: its height where the landing block begins,
+                y_i - cos theta_i - ((x_L - x_i - sin theta_i) / xd_i)^2 / 2,
+                exceeds that block's top by CLEARANCE (the paper's edge
+                margins alone let the foot strike a stair edge);
 - validity      the model's margins G(S_i) >= 0 (takeoff forward, vertical
                 and leg speed: where the exact map succeeds);
 - domain        bounds on xd_i and v_i: the model's sampled box;
-- terminal      x_N = x_0 + d (receding horizon), with xd_N inside a band
+- terminal      x_N >= x_0 + d (receding horizon: the plan covers the
+                preview; the paper asks x_N = x_0 + d, which on stepping stones
+                often puts the last apex where no hop can end), with xd_N inside a band
                 around the goal speed (TERMINAL_SPEED_BAND in horizon.py),
                 or, where the preview reaches the end, x_N >= D,
                 xd_N = xd_goal, y_N = y_goal.
@@ -48,7 +56,7 @@ from ..terrain import ppval
 THETA, PB, PT, XC, V, X, XD, Y = range(8)
 NV = 8
 # Rows of a step's constraints (R_G0 .. R_G0 + 2 are the margins).
-R_DX, R_XD, R_Y, R_FOOT, R_LEN, R_TD, R_G0 = range(7)
+R_DX, R_XD, R_Y, R_FOOT, R_LEN, R_TD, R_CLR, R_G0 = range(8)
 N_MARGINS = 3
 NR = R_G0 + N_MARGINS
 # Columns of a step's Jacobian block: its own 8 variables, then z_i's.
@@ -58,6 +66,7 @@ NC = 11
 S_COLUMNS = (C_XD0, V, THETA, PB, PT)
 
 RECEDING, FINAL = "receding", "final"
+CLEARANCE = 0.02   # the foot passes this far above a higher block before the foothold's
 
 
 @njit(cache=True)
@@ -124,6 +133,8 @@ class HorizonNLP:
         self.grad = np.empty(self.n)
         self.H = np.zeros((self.n, self.n))
         self.z0 = np.zeros(3)
+        self.clear_x = np.zeros(N)       # left end of each foothold's block
+        self.clear_h = np.full(N, -np.inf)  # top to clear before it (-inf: none)
         self.evaluations = 0
         self._w_evaluated = None
 
@@ -168,7 +179,7 @@ class HorizonNLP:
         # dynamics, foothold and touchdown rows are equalities (0 already)
 
     # -- per-solve data ---------------------------------------------------------
-    def set_problem(self, z0, view, target, foothold_bounds=None):
+    def set_problem(self, z0, view, target, foothold_bounds=None, clearance=None):
         """Measured apex, terrain view, terminal target, foothold boxes.
 
         Parameters
@@ -182,6 +193,9 @@ class HorizonNLP:
         foothold_bounds : ndarray (N, 2), optional
             Interval each foothold is confined to (a start's safe-region
             sequence); unbounded when None.
+        clearance : ndarray (N, 2), optional
+            Per step (x_L, H): the landing block's left end and the highest
+            top the foot must clear before it (H = -inf: nothing to clear).
         """
         self.z0[:] = z0
         hb, hcoef = view.smooth_height_pp
@@ -190,7 +204,7 @@ class HorizonNLP:
         self._w_evaluated = None
         t = self.m_steps
         if self.terminal == RECEDING:
-            self.cl[t] = self.cu[t] = target["x"]
+            self.cl[t], self.cu[t] = target["x"], np.inf
         else:
             self.cl[t], self.cu[t] = target["x"], np.inf
             self.cl[t + 1] = self.cu[t + 1] = target["xd"]
@@ -198,6 +212,15 @@ class HorizonNLP:
         for i in range(self.N):
             lo, hi = (-np.inf, np.inf) if foothold_bounds is None else foothold_bounds[i]
             self.xl[NV * i + XC], self.xu[NV * i + XC] = lo, hi
+        if clearance is None:
+            self.clear_x[:], self.clear_h[:] = 0.0, -np.inf
+        else:
+            self.clear_x[:], self.clear_h[:] = clearance[:, 0], clearance[:, 1]
+        active = np.isfinite(self.clear_h)
+        rows = NR * np.arange(self.N) + R_CLR
+        self.cl[rows] = np.where(active, 0.0, -np.inf)
+        self.cu[rows] = np.inf
+        self._clear_active = active
         if self.terminal == RECEDING and "xd_band" in target:
             # the preview's last apex stays within reach of the goal speed
             b = NV * (self.N - 1) + XD
@@ -239,6 +262,11 @@ class HorizonNLP:
         cs[:, R_FOOT] = xc - x_prev - xd_prev * v - st
         cs[:, R_LEN] = W[:, X] - x_prev
         cs[:, R_TD] = y_prev - h - ct - 0.5 * v * v
+        act = self._clear_active
+        a = self.clear_x - x_prev - st
+        r = a / xd_prev
+        cs[:, R_CLR] = np.where(act, y_prev - ct - 0.5 * r * r
+                                - np.where(act, self.clear_h, 0.0) - CLEARANCE, 0.0)
         cs[:, R_G0:R_G0 + N_MARGINS] = G
         xN = W[-1, X]
         c[self.m_steps] = xN
@@ -267,6 +295,10 @@ class HorizonNLP:
         B[:, R_TD, XC] = -dh
         B[:, R_TD, THETA] = st
         B[:, R_TD, V] = -v
+        B[:, R_CLR, C_Y0] = act * 1.0
+        B[:, R_CLR, C_X0] = act * r / xd_prev
+        B[:, R_CLR, C_XD0] = act * r * r / xd_prev
+        B[:, R_CLR, THETA] = act * (st + r * ct / xd_prev)
         for k in range(N_MARGINS):
             B[:, R_G0 + k, cols] = JG[:, k, :]
         self.jac_data[:-self._n_term] = B.reshape(-1)[self._take]
@@ -312,6 +344,20 @@ class HorizonNLP:
         Hel[:, V, C_XD0] -= yr[:, R_FOOT]
         Hel[:, THETA, THETA] += yr[:, R_FOOT] * st + yr[:, R_TD] * ct
         Hel[:, V, V] -= yr[:, R_TD]
+        # clearance row: y - cos(theta) - a^2 / (2 xd^2), a = x_L - x - sin(theta)
+        xd0 = self.S[:, 0]
+        a = self.clear_x - self._previous_apexes(W)[:, 0] - st
+        wc = yr[:, R_CLR] * self._clear_active
+        q = np.zeros((N, 3, 3))   # Hessian of a^2 / (2 xd^2) in (x, xd, theta)
+        q[:, 0, 0] = 1.0 / xd0 ** 2
+        q[:, 0, 1] = q[:, 1, 0] = 2.0 * a / xd0 ** 3
+        q[:, 0, 2] = q[:, 2, 0] = ct / xd0 ** 2
+        q[:, 1, 1] = 3.0 * a * a / xd0 ** 4
+        q[:, 1, 2] = q[:, 2, 1] = 2.0 * a * ct / xd0 ** 3
+        q[:, 2, 2] = (ct * ct + a * st) / xd0 ** 2
+        qc = [C_X0, C_XD0, THETA]
+        Hel[:, np.array(qc)[:, None], np.array(qc)[None, :]] -= wc[:, None, None] * q
+        Hel[:, THETA, THETA] += wc * ct
         # terrain cost curvature, by a central difference of C'
         cb, ccoef = self._pp[2], self._pp[3]
         for i in range(N):

@@ -16,9 +16,11 @@ from .nlp import NV, PB, PT, THETA, V, X, XC, XD, Y
 
 # Loose kinematic envelopes used only to prune sequences (not constraints).
 FOOT_SPACING = (0.6, 2.8)     # distance between consecutive footholds
-LAST_FOOT_TO_APEX = (0.2, 1.6)  # final apex ahead of the last foothold
+LAST_FOOT_TO_APEX = (0.4, 2.0)  # final apex ahead of the last foothold
 MAX_SEQUENCES = 12            # starts per N at most (the nearest-first ones)
 DEFAULT_CONTROLS = (np.radians(15.0), 1.0, 1.0)  # theta, Pb, Pt of a cold start
+CLEARANCE_REACH = 1.5        # blocks this far before a foothold's block can be under the foot
+ROLLOUT_FORCE = 2.0           # Pb = Pt of a rollout start (keeps the apex energy)
 
 
 def block_tops_of(view, intervals):
@@ -63,10 +65,7 @@ def sequences(z0, view, N, x_end, limits, v_range, final=False):
         i = len(seq)
         if i == N:
             lo, hi = ranges[-1]
-            if final:
-                ok = hi >= x_end - LAST_FOOT_TO_APEX[1]
-            else:
-                ok = hi >= x_end - LAST_FOOT_TO_APEX[1] and lo <= x_end - LAST_FOOT_TO_APEX[0]
+            ok = hi >= x_end - LAST_FOOT_TO_APEX[1]   # the last apex reaches x_end
             if ok:
                 found.append((tuple(seq), np.array(ranges)))
             return
@@ -81,8 +80,6 @@ def sequences(z0, view, N, x_end, limits, v_range, final=False):
             else:
                 plo, phi = ranges[-1]
                 lo, hi = max(a, plo + FOOT_SPACING[0]), min(b, phi + FOOT_SPACING[1])
-            if not final:
-                hi = min(hi, x_end - LAST_FOOT_TO_APEX[0])
             if lo <= hi:
                 extend(seq + [k], ranges + [(lo, hi)])
             if a > (ranges[-1][1] + FOOT_SPACING[1] if ranges else np.inf):
@@ -129,10 +126,68 @@ def cold_start(z0, view, N, x_end, ranges, v_range, final_state=None):
     return w
 
 
+def rollout_start(z0, view, N, x_end, ranges, model, limits, final_state=None):
+    """A dynamically consistent start: footholds spread inside their ranges,
+    each reached by choosing the leg angle (a bisection on the closed-form
+    foothold), the step itself simulated on the planning model with moderate
+    forces. Only the terminal condition is left for the SQP to meet.
+    """
+    v_lo, v_hi = model.domain_low[1], model.domain_high[1]
+    th_lo, th_hi = max(limits.theta[0], model.domain_low[2]), min(limits.theta[1], model.domain_high[2])
+    xd_lo, xd_hi = model.domain_low[0], model.domain_high[0]
+    x0 = z0[0]
+    ideal = x0 + (np.arange(N) + 0.5) * (x_end - x0) / N
+    feet = np.clip(ideal, ranges[:, 0], ranges[:, 1])
+    w = np.empty(N * NV)
+    W = w.reshape(N, NV)
+    x, xd, y = z0
+    S = np.empty((1, 5))
+    out = (np.empty((1, 4)), np.empty((1, 4, 5)), np.empty((1, 3)), np.empty((1, 3, 5)))
+    for i in range(N):
+        h = float(view.smooth_height(feet[i]))
+
+        def foothold(th):
+            v = np.sqrt(2 * max(y - h - np.cos(th), 0.5 * v_lo ** 2))
+            return x + xd * min(v, v_hi) + np.sin(th)
+
+        a, b = th_lo, th_hi
+        for _ in range(40):   # foothold(theta) increases with theta
+            mid = 0.5 * (a + b)
+            a, b = (mid, b) if foothold(mid) < feet[i] else (a, mid)
+        th = 0.5 * (a + b)
+        v = float(np.clip(np.sqrt(2 * max(y - h - np.cos(th), 0.0)), v_lo, v_hi))
+        S[0] = (np.clip(xd, xd_lo, xd_hi), v, th, ROLLOUT_FORCE, ROLLOUT_FORCE)
+        model.evaluate_into(S, *out)
+        step = out[0][0]
+        W[i, THETA], W[i, PB], W[i, PT] = th, ROLLOUT_FORCE, ROLLOUT_FORCE
+        W[i, XC] = x + S[0, 0] * v + np.sin(th)
+        W[i, V] = v
+        x, xd, y = x + step[0], step[1], h + step[2]
+        W[i, X], W[i, XD], W[i, Y] = x, xd, y
+    if final_state is not None:
+        W[-1, XD], W[-1, Y] = final_state
+    return w
+
+
+def clearances(view, seq):
+    """Per foothold (x_L, H): the left end of its block and the highest top
+    among the blocks just before it (within a step's reach) if that top is
+    above the landing block's, else H = -inf (nothing to clear)."""
+    safe = view.safe_intervals()[list(seq)]
+    tops = block_tops_of(view, safe)
+    blocks = view.blocks
+    out = np.empty((len(seq), 2))
+    for i, (xl, xr, h) in enumerate(tops):
+        before = blocks[(blocks[:, 1] <= xl + 1e-12) & (blocks[:, 1] > xl - CLEARANCE_REACH)]
+        H = before[:, 2].max() if before.shape[0] else -np.inf
+        out[i] = (xl, H if H > h else -np.inf)
+    return out
+
+
 def foothold_boxes(view, seq):
-    """Bounds for each foothold: the block top under its safe interval."""
-    tops = block_tops_of(view, view.safe_intervals()[list(seq)])
-    return tops[:, :2].copy()
+    """Bounds for each foothold: its safe interval (the block top less the
+    edge margins), so the terrain cost is zero at every feasible point."""
+    return view.safe_intervals()[list(seq)].copy()
 
 
 def sequence_of(view, footholds):

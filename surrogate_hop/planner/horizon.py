@@ -14,16 +14,22 @@ from . import regions
 from .nlp import FINAL, NV, RECEDING, HorizonNLP, X, XC, XD, Y
 from .sqp import SQPSolver
 
-FEASIBLE_TOL = 1e-5   # max constraint violation of a solution the planner may use
+FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
+                      # executed, and that one is checked on the exact map
 SQP_MAX_ITER = 80
 SQP_TOL_OPT = 1e-6
 SQP_TOL_FEAS = 1e-9
-# A receding plan is free at its far end, and energy per distance falls with
-# speed, so unconstrained previews let the hopper speed up step after step
-# until the paper's final condition (back to the start speed within one
-# preview) is out of reach. The last apex of every preview is kept within
-# this band of the goal speed.
-TERMINAL_SPEED_BAND = 0.4
+# A receding plan is free at its far end, and energy per distance falls as the
+# hopper goes faster and lower, so unconstrained previews drift step after step
+# toward fast, low apexes: cheap on the flat, but the states from which no
+# stair can be climbed and no ditch after a short stone crossed, and from
+# which the paper's final condition (back to the start speed and height within
+# one preview) is out of reach. Every planned apex is therefore kept in a band
+# around the start state: speed within APEX_SPEED_BAND of the goal speed and
+# height above the ground under it at least the start's less APEX_HEIGHT_BAND.
+APEX_SPEED_BAND = 0.25
+APEX_HEIGHT_BAND = 0.1
+FALLBACK_CANDIDATES = 3  # near-miss plans whose first step may be tried when none is feasible
 ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2)
 SQP_HESSIAN = "exact"  # Newton-SQP on the model's second derivatives (see nlp.py)
 
@@ -54,6 +60,7 @@ class Plan:
     iterations: int = 0
     time_s: float = 0.0
     tried: list = field(default_factory=list)
+    fallback: bool = False   # candidates are near misses, not feasible plans
 
     @property
     def best(self):
@@ -88,8 +95,7 @@ class HorizonPlanner:
         """(terminal, target, [N ...]) for the apex z0 on a terrain of ``length``."""
         x0 = z0[0]
         if x0 + self.horizon < length:
-            band = (goal[0] - TERMINAL_SPEED_BAND, goal[0] + TERMINAL_SPEED_BAND)
-            return (RECEDING, {"x": x0 + self.horizon, "xd_band": band},
+            return (RECEDING, dict(self._band(goal), x=x0 + self.horizon),
                     self.limits.steps_for(self.horizon))
         remaining = max(length - x0, 1e-3)
         d_min, d_max = self.limits.step_length
@@ -97,8 +103,13 @@ class HorizonPlanner:
         hi = max(lo, int(np.floor((remaining + 0.5 * d_min) / d_min)))
         # aim past D by more than the exact check's tolerance, so that a step
         # that passes the check has really arrived
-        target = {"x": length + ARRIVAL_MARGIN, "xd": goal[0], "y": goal[1]}
+        target = dict(self._band(goal), x=length + ARRIVAL_MARGIN, xd=goal[0], y=goal[1])
         return FINAL, target, list(range(lo, min(hi, lo + 2) + 1))
+
+    @staticmethod
+    def _band(goal):
+        return {"xd_band": (goal[0] - APEX_SPEED_BAND, goal[0] + APEX_SPEED_BAND),
+                "y_rel_min": goal[2] - APEX_HEIGHT_BAND}
 
     def _shifted(self, N, terminal, target):
         """The previous plan moved on by one step, as a start for N steps."""
@@ -161,6 +172,12 @@ class HorizonPlanner:
                 if cand.usable:
                     plan.candidates.append(cand)
         plan.candidates.sort(key=lambda c: c.f)
+        if not plan.candidates and plan.tried:
+            # Nothing met the constraints: fall back on the nearest misses.
+            # Only their first step is used, and only if it passes the exact
+            # check; the next replan starts again from the real state.
+            plan.fallback = True
+            plan.candidates = sorted(plan.tried, key=lambda c: c.max_violation)[:FALLBACK_CANDIDATES]
         plan.time_s = time.perf_counter() - t0
         return plan
 

@@ -30,9 +30,13 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
 - validity      the model's margins G(S_i) >= 0 (takeoff forward, vertical
                 and leg speed: where the exact map succeeds);
 - domain        bounds on xd_i and v_i: the model's sampled box;
+- apex band     every planned apex keeps its speed within a band of the
+                goal speed and its height above the ground under it, y_i -
+                h(x_i), above a floor (APEX_SPEED_BAND, APEX_HEIGHT_BAND in
+                horizon.py): a recoverable set (see there);
 - terminal      x_N >= x_0 + d (receding horizon: the plan covers the
                 preview; the paper asks x_N = x_0 + d, which on stepping stones
-                often puts the last apex where no hop can end), with xd_N inside a band
+                often puts the last apex where no hop can end),
                 around the goal speed (TERMINAL_SPEED_BAND in horizon.py),
                 or, where the preview reaches the end, x_N >= D,
                 xd_N = xd_goal, y_N = y_goal.
@@ -56,7 +60,7 @@ from ..terrain import ppval
 THETA, PB, PT, XC, V, X, XD, Y = range(8)
 NV = 8
 # Rows of a step's constraints (R_G0 .. R_G0 + 2 are the margins).
-R_DX, R_XD, R_Y, R_FOOT, R_LEN, R_TD, R_CLR, R_G0 = range(8)
+R_DX, R_XD, R_Y, R_FOOT, R_LEN, R_TD, R_CLR, R_APEX, R_G0 = range(9)
 N_MARGINS = 3
 NR = R_G0 + N_MARGINS
 # Columns of a step's Jacobian block: its own 8 variables, then z_i's.
@@ -105,7 +109,9 @@ class HorizonNLP:
         self.N, self.model, self.limits, self.terminal = N, model, limits, terminal
         self.n = NV * N
         self.m_steps = NR * N
-        self._n_term = 1 if terminal == RECEDING else 3
+        # terminal rows: receding x_N; final (x_N, xd_N, y_N)
+        self._term_pattern = [(0, X)] if terminal == RECEDING else [(0, X), (1, XD), (2, Y)]
+        self._n_term = len(self._term_pattern)
         self.m = self.m_steps + self._n_term
         # global index of each local column of a step's block (-1: z_0, fixed)
         g = np.full((N, NC), -1, dtype=np.int64)
@@ -127,6 +133,7 @@ class HorizonNLP:
         self.G = np.empty((N, N_MARGINS))
         self.JG = np.empty((N, N_MARGINS, 5))
         self.h, self.dh = np.empty(N), np.empty(N)
+        self.h_apex, self.dh_apex = np.empty(N), np.empty(N)
         self.cost, self.dcost = np.empty(N), np.empty(N)
         self.block = np.zeros((N, NR, NC))
         self.c = np.empty(self.m)
@@ -150,8 +157,7 @@ class HorizonNLP:
                     cols.append(self._gidx[i, cc])
                     take.append((i * NR + r) * NC + cc)
         xN = NV * (self.N - 1)
-        term_vars = [X] if self.terminal == RECEDING else [X, XD, Y]
-        for k, v in enumerate(term_vars):
+        for k, v in self._term_pattern:
             rows.append(self.m_steps + k)
             cols.append(xN + v)
         self.jac_rows = np.array(rows, dtype=np.int64)
@@ -162,6 +168,7 @@ class HorizonNLP:
 
     def _static_bounds(self):
         lim, lo, hi = self.limits, self.model.domain_low, self.model.domain_high
+        self._xd_domain = []
         for i in range(self.N):
             b = NV * i
             self.xl[b + THETA], self.xu[b + THETA] = max(lim.theta[0], lo[2]), min(lim.theta[1], hi[2])
@@ -172,6 +179,7 @@ class HorizonNLP:
                 self.xl[b + XD], self.xu[b + XD] = lo[0], hi[0]
             else:
                 self.xl[b + XD] = 0.0
+            self._xd_domain.append((self.xl[b + XD], self.xu[b + XD]))
             r = NR * i
             self.cl[r + R_LEN], self.cu[r + R_LEN] = lim.step_length
             self.cl[r + R_G0:r + R_G0 + N_MARGINS] = 0.0
@@ -221,10 +229,17 @@ class HorizonNLP:
         self.cl[rows] = np.where(active, 0.0, -np.inf)
         self.cu[rows] = np.inf
         self._clear_active = active
-        if self.terminal == RECEDING and "xd_band" in target:
-            # the preview's last apex stays within reach of the goal speed
-            b = NV * (self.N - 1) + XD
-            self.xl[b], self.xu[b] = target["xd_band"]
+        # every planned apex stays in the band around the goal speed and above
+        # the floor of apex heights (the final one is pinned in a final plan)
+        lo, hi = target.get("xd_band", (-np.inf, np.inf))
+        last = self.N - 1 if self.terminal == FINAL else self.N
+        for i in range(last):
+            b = NV * i + XD
+            self.xl[b] = max(self._xd_domain[i][0], lo)
+            self.xu[b] = min(self._xd_domain[i][1], hi)
+        rows = NR * np.arange(self.N) + R_APEX
+        self.cl[rows] = target.get("y_rel_min", -np.inf)
+        self.cu[rows] = np.inf
 
     # -- evaluation ----------------------------------------------------------------
     def _previous_apexes(self, W):
@@ -267,6 +282,12 @@ class HorizonNLP:
         r = a / xd_prev
         cs[:, R_CLR] = np.where(act, y_prev - ct - 0.5 * r * r
                                 - np.where(act, self.clear_h, 0.0) - CLEARANCE, 0.0)
+        ha = self.h_apex
+        dha = self.dh_apex
+        for i in range(N):
+            ha[i] = ppval(hb, hcoef, W[i, X], 0)
+            dha[i] = ppval(hb, hcoef, W[i, X], 1)
+        cs[:, R_APEX] = W[:, Y] - ha
         cs[:, R_G0:R_G0 + N_MARGINS] = G
         xN = W[-1, X]
         c[self.m_steps] = xN
@@ -295,6 +316,8 @@ class HorizonNLP:
         B[:, R_TD, XC] = -dh
         B[:, R_TD, THETA] = st
         B[:, R_TD, V] = -v
+        B[:, R_APEX, Y] = 1.0
+        B[:, R_APEX, X] = -self.dh_apex
         B[:, R_CLR, C_Y0] = act * 1.0
         B[:, R_CLR, C_X0] = act * r / xd_prev
         B[:, R_CLR, C_XD0] = act * r * r / xd_prev

@@ -150,11 +150,12 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     planner = getattr(model, "name", planner)
     start = dict(START if start is None else start)
     ground = float(terr.blocks[0, 2])
-    goal = (start["xd"], start["y"] + ground)
+    goal = (start["xd"], start["y"] + ground, start["y"])  # speed, height, height above ground
     z = np.array([start["x"], start["xd"], start["y"] + ground])
     hp = HorizonPlanner(model, limits, horizon)
     steps, status = [], "max_steps"
     counters = {"solves": 0, "sqp_iterations": 0, "repairs": 0, "fallbacks": 0,
+                "infeasible_plans": 0,
                 "exact_evaluations_planning": 0, "exact_evaluations_check": 0}
     for _ in range(max_steps):
         if z[0] >= terr.length:
@@ -184,8 +185,10 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         cand, res, check, rank = executed
         counters["repairs"] += check != "ok"
         counters["fallbacks"] += rank > 0
+        counters["infeasible_plans"] += plan.fallback
         hp.previous = cand
         steps.append(step_record(z, res, cand, plan.time_s, check, cand.N))
+        steps[-1]["plan_feasible"] = not plan.fallback
         z = res.next_apex.copy()
         if progress is not None:
             progress(z[0], terr.length)

@@ -10,6 +10,7 @@ the planned apex; a step whose foothold is unsafe is never executed.
 import numpy as np
 
 from .. import exact
+from ..exact import stepmap as _sm
 
 CHECK_TOLERANCE = 1e-2     # next apex may differ from the plan by this (inf-norm)
 FINAL_TOLERANCE = 1e-3     # ... and on the final step, speed and height by this
@@ -17,6 +18,8 @@ FOOTHOLD_TOLERANCE = 1e-3  # a foothold this close to a safe interval is safe
 NEWTON_ITERATIONS = 4
 NEWTON_TOL = 1e-9
 FD_STEP = 1e-7
+EXECUTABLE = ("ok", "repaired", "repaired_foothold", "deviates")  # checks a step may pass with
+FOOTHOLD_INSET = 0.01      # a repaired foothold lands this far inside its safe interval
 
 
 def foothold_is_safe(terr, x_c):
@@ -38,7 +41,66 @@ def deviation(res, z1, final):
     return gap.max() / CHECK_TOLERANCE
 
 
-def check_step(z0, u0, z1, terr, limits, beta=exact.BETA, final=False):
+def _foothold_theta(z0, theta0, target, terr, limits):
+    """Leg angle that puts the first foothold at ``target``, or None.
+
+    The foothold moves forward monotonically with theta while it stays on
+    one block; the search starts from the planned angle ``theta0`` and
+    brackets toward the target, shrinking the far end until the foot lands
+    on a block there (not in a ditch).
+    """
+    x0, xd0, y0 = z0
+
+    def foot(th):
+        status, x_c, _ = _sm.touchdown_on_blocks(x0, xd0, y0, th, terr.blocks)
+        return x_c if status == exact.OK else np.nan
+
+    f0 = foot(theta0)
+    if not np.isfinite(f0):
+        return None
+    far = limits.theta[1] if target > f0 else limits.theta[0]
+    for _ in range(30):   # pull the far end in until it lands past the target
+        ff = foot(far)
+        if np.isfinite(ff) and (ff - target) * (f0 - target) <= 0:
+            break
+        far = 0.5 * (far + theta0)
+    else:
+        return None
+    a, b = theta0, far
+    for _ in range(50):
+        mid = 0.5 * (a + b)
+        fm = foot(mid)
+        if not np.isfinite(fm):
+            b = mid
+            continue
+        if (fm - target) * (f0 - target) > 0:
+            a = mid
+        else:
+            b = mid
+    return b
+
+
+def repair_foothold(z0, u0, foothold, terr, limits, beta=exact.BETA):
+    """Move an unsafe first foothold to the nearest safe point by the leg
+    angle alone (forces kept): the descent is closed form, so this is a
+    one-dimensional root solve on the real blocks."""
+    safe = terr.safe_intervals()
+    if safe.shape[0] == 0 or not np.isfinite(foothold):
+        return None
+    near = np.clip(foothold, safe[:, 0] + FOOTHOLD_INSET, safe[:, 1] - FOOTHOLD_INSET)
+    order = np.argsort(np.abs(near - foothold))
+    for k in order[:2]:
+        th = _foothold_theta(z0, u0[0], near[k], terr, limits)
+        if th is None:
+            continue
+        u = np.array([th, u0[1], u0[2]])
+        res = exact.step(z0, u, terr, beta)
+        if res.success and foothold_is_safe(terr, res.foothold[0]):
+            return res
+    return None
+
+
+def check_step(z0, u0, z1, terr, limits, beta=exact.BETA, final=False, foothold=None):
     """Run a planned step on the exact map; repair it if it misses the plan.
 
     Returns
@@ -46,7 +108,9 @@ def check_step(z0, u0, z1, terr, limits, beta=exact.BETA, final=False):
     result : exact.StepResult
         The step to execute (exact values), or the failing one.
     check : str
-        "ok", "repaired" (Newton corrections made it pass), "deviates" (safe,
+        "ok", "repaired" (Newton corrections made it pass),
+        "repaired_foothold" (the leg angle moved an unsafe foothold to the
+        nearest safe point; then it is executed as it lands), "deviates" (safe,
         but still off the plan after repair: executed, the next replan starts
         from where it really lands), "unsafe_foothold" or an exact-map status
         name (not executable).
@@ -56,8 +120,13 @@ def check_step(z0, u0, z1, terr, limits, beta=exact.BETA, final=False):
     u = np.asarray(u0, dtype=float).copy()
     res = exact.step(z0, u, terr, beta)
     evals = 1
-    if res.success and not foothold_is_safe(terr, res.foothold[0]):
-        return res, "unsafe_foothold", evals
+    if not res.success or not foothold_is_safe(terr, res.foothold[0]):
+        target = foothold if foothold is not None else res.foothold[0]
+        fixed = repair_foothold(z0, u, target, terr, limits, beta)
+        evals += 1 + 2 * 50   # the step, and the touchdown bisections (closed form)
+        if fixed is None:
+            return res, (res.status_name if not res.success else "unsafe_foothold"), evals
+        return fixed, "repaired_foothold", evals
     if res.success and deviation(res, z1, final) <= 1.0:
         return res, "ok", evals
     lo = np.array([limits.theta[0], limits.Pb[0], limits.Pt[0]])

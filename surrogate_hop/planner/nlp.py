@@ -70,6 +70,7 @@ NC = 11
 S_COLUMNS = (C_XD0, V, THETA, PB, PT)
 
 RECEDING, FINAL = "receding", "final"
+FINAL_APEX_GAP = 0.8   # in a final plan, apexes before the last stay this far before D
 CLEARANCE = 0.02   # the foot passes this far above a higher block before the foothold's
 
 
@@ -237,6 +238,11 @@ class HorizonNLP:
             b = NV * i + XD
             self.xl[b] = max(self._xd_domain[i][0], lo)
             self.xu[b] = min(self._xd_domain[i][1], hi)
+        if self.terminal == FINAL:
+            # the apexes before the last stay far enough behind the end of the
+            # terrain that one more step still has a foothold on it
+            for i in range(self.N - 1):
+                self.xu[NV * i + X] = target["x"] - FINAL_APEX_GAP
         rows = NR * np.arange(self.N) + R_APEX
         self.cl[rows] = target.get("y_rel_min", -np.inf)
         self.cu[rows] = np.inf

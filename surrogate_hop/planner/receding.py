@@ -174,9 +174,10 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         for rank, cand in enumerate(plan.candidates):
             u, feet, apexes = hp.unpack(cand, z)
             final = cand.terminal == "final" and cand.N == 1
-            res, check, evals = chk.check_step(z, u[0], apexes[1], terr, limits, beta, final)
+            res, check, evals = chk.check_step(z, u[0], apexes[1], terr, limits, beta, final,
+                                               foothold=feet[0])
             counters["exact_evaluations_check"] += evals
-            if check in ("ok", "repaired", "deviates"):
+            if check in chk.EXECUTABLE:
                 executed = (cand, res, check, rank)
                 break
         if executed is None:

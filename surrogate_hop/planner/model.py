@@ -37,10 +37,8 @@ class SurrogateModel:
         self.exact_evaluations = 0  # exact-map steps spent planning: none
 
     def evaluate_into(self, S, Y, J, G, JG):
-        Q = to_inputs(S)
-        self.surrogate.evaluate_into(Q, Y, J, G, JG)
-        to_sampling_jacobian(S, J)
-        to_sampling_jacobian(S, JG)
+        # the surrogate's own coordinates: one kernel call, no conversion
+        self.surrogate.evaluate_sampling_into(S, Y, J, G, JG)
 
     def hessians(self, Q):
         """Second derivatives in S of Y and G, (n,4,5,5) and (n,3,5,5), by

@@ -70,7 +70,7 @@ NC = 11
 S_COLUMNS = (C_XD0, V, THETA, PB, PT)
 
 RECEDING, FINAL = "receding", "final"
-FINAL_APEX_GAP = 0.8   # in a final plan, apexes before the last stay this far before D
+FINAL_APEX_GAP = 0.5   # in a final plan, apexes before the last stay this far before D
 CLEARANCE = 0.02   # the foot passes this far above a higher block before the foothold's
 
 

@@ -1,0 +1,63 @@
+"""Benchmark: whole receding-horizon runs, surrogate planner against the
+exact-map planner, on the same terrains in one run.
+
+    python bench/planner.py [--seeds 0 1 2] [--kinds stones stairs mixed] [--planners surrogate exact]
+
+Prints one row per run and a summary per planner (success, MCOT, replan
+time median / p99, exact checks that needed repair), as markdown.
+"""
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+from surrogate_hop.planner import run
+from surrogate_hop.terrain import Terrain
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--kinds", nargs="+", default=["stones", "stairs", "mixed"])
+    ap.add_argument("--planners", nargs="+", default=["surrogate", "exact"])
+    ap.add_argument("--horizon", type=float, default=4.0)
+    args = ap.parse_args()
+
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, "
+          f"python {platform.python_version()}")
+    print()
+    print("| terrain | seed | planner | arrived | steps | MCOT | replan median | replan p99 | repairs | infeasible plans | wall |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    summary = {p: {"ok": 0, "n": 0, "times": [], "mcot": []} for p in args.planners}
+    for kind in args.kinds:
+        for seed in args.seeds:
+            terr = Terrain.generate(kind, seed=seed)
+            for name in args.planners:
+                t = time.perf_counter()
+                res = run(terr, planner=name, horizon=args.horizon)
+                wall = time.perf_counter() - t
+                times = res.plan_times()
+                s = summary[name]
+                s["n"] += 1
+                s["ok"] += res.success
+                s["times"] += list(times)
+                if res.success:
+                    s["mcot"].append(res.mcot)
+                print(f"| {kind} | {seed} | {name} | {res.success if res.success else res.status} | "
+                      f"{len(res.steps)} | {res.mcot:.4f} | {1e3 * np.median(times):.1f} ms | "
+                      f"{1e3 * np.percentile(times, 99):.1f} ms | {res.counters['repairs']} | "
+                      f"{res.counters['infeasible_plans']} | {wall:.1f} s |", flush=True)
+    print()
+    print("| planner | arrived | mean MCOT (arrived) | replan median | replan p99 |")
+    print("| --- | --- | --- | --- | --- |")
+    for name, s in summary.items():
+        t = np.array(s["times"])
+        print(f"| {name} | {s['ok']}/{s['n']} | "
+              f"{np.mean(s['mcot']) if s['mcot'] else float('nan'):.4f} | "
+              f"{1e3 * np.median(t):.1f} ms | {1e3 * np.percentile(t, 99):.1f} ms |")
+
+
+if __name__ == "__main__":
+    main()

@@ -20,21 +20,32 @@ def model():
     return ExactModel()
 
 
-def nlp_at(model, terminal, N=3):
-    terr = Terrain.stairs(0)
-    z0 = np.array([0.0, 1.1, 1.2])
+STAIR_DOWN = Terrain([[0.0, 1.5, 0.3], [1.5, 6.0, 0.0]])
+
+
+def nlp_at(model, terminal, N=3, terr=None, z0=(0.0, 1.1, 1.2)):
+    terr = terr or Terrain.stairs(0)
+    z0 = np.array(z0)
     view = terr.crop(0.0, 4.0)
     v_range = (model.domain_low[1], model.domain_high[1])
-    seq, r = regions.sequences(z0, view, N, 4.0, LIM, v_range)[0]
+    seqs = regions.sequences(z0, view, N, 4.0, LIM, v_range)
+    seq, r = seqs[-1]
     nlp = HorizonNLP(N, model, LIM, terminal=terminal)
-    nlp.set_problem(z0, view, {"x": 4.0, "xd": 1.1, "y": 1.2}, regions.foothold_boxes(view, seq))
+    target = {"x": 4.0, "xd": 1.1, "y": 1.2, "xd_band": (0.8, 1.4), "y_rel_min": 1.0}
+    nlp.set_problem(z0, view, target, regions.foothold_boxes(view, seq),
+                    regions.clearances(view, seq))
     w = regions.cold_start(z0, view, N, 4.0, r, v_range) + 0.01
     return nlp, w
 
 
-@pytest.mark.parametrize("terminal", [RECEDING, FINAL])
-def test_nlp_derivatives_match_finite_differences(model, terminal):
-    nlp, w = nlp_at(model, terminal)
+@pytest.mark.parametrize("terminal,stair_down", [(RECEDING, False), (FINAL, False),
+                                                 (RECEDING, True)])
+def test_nlp_derivatives_match_finite_differences(model, terminal, stair_down):
+    if stair_down:   # a stair down ahead: the clearance rows are active
+        nlp, w = nlp_at(model, terminal, terr=STAIR_DOWN, z0=(0.0, 1.1, 1.5))
+        assert np.isfinite(nlp.clear_h).any()
+    else:
+        nlp, w = nlp_at(model, terminal)
     f, g, c, jd = nlp.evaluate(w)
     g, c, jd = g.copy(), c.copy(), jd.copy()
     J = np.zeros((nlp.m, nlp.n))

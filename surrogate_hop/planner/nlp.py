@@ -285,8 +285,8 @@ class HorizonNLP:
         cs[:, R_TD] = y_prev - h - ct - 0.5 * v * v
         act = self._clear_active
         a = self.clear_x - x_prev - st
-        r = a / xd_prev
-        cs[:, R_CLR] = np.where(act, y_prev - ct - 0.5 * r * r
+        ratio = a / xd_prev      # time for the foot to reach the landing block
+        cs[:, R_CLR] = np.where(act, y_prev - ct - 0.5 * ratio * ratio
                                 - np.where(act, self.clear_h, 0.0) - CLEARANCE, 0.0)
         ha = self.h_apex
         dha = self.dh_apex
@@ -325,9 +325,9 @@ class HorizonNLP:
         B[:, R_APEX, Y] = 1.0
         B[:, R_APEX, X] = -self.dh_apex
         B[:, R_CLR, C_Y0] = act * 1.0
-        B[:, R_CLR, C_X0] = act * r / xd_prev
-        B[:, R_CLR, C_XD0] = act * r * r / xd_prev
-        B[:, R_CLR, THETA] = act * (st + r * ct / xd_prev)
+        B[:, R_CLR, C_X0] = act * ratio / xd_prev
+        B[:, R_CLR, C_XD0] = act * ratio * ratio / xd_prev
+        B[:, R_CLR, THETA] = act * (st + ratio * ct / xd_prev)
         for k in range(N_MARGINS):
             B[:, R_G0 + k, cols] = JG[:, k, :]
         self.jac_data[:-self._n_term] = B.reshape(-1)[self._take]

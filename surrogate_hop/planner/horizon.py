@@ -17,7 +17,9 @@ from .sqp import SQPSolver
 FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
                       # executed, and that one is checked on the exact map
 SQP_MAX_ITER = 80
-SQP_TOL_OPT = 1e-6
+SQP_TOL_OPT = 1e-5    # stationarity; the cost is O(0.1-1) per replan
+SQP_ABANDON = (20, 1e-2)  # drop a start still this infeasible after this many iterations
+QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing refines
 SQP_TOL_FEAS = 1e-9
 # A receding plan is free at its far end, and energy per distance falls as the
 # hopper goes faster and lower, so unconstrained previews drift step after step
@@ -88,7 +90,9 @@ class HorizonPlanner:
         if key not in self._solvers:
             nlp = HorizonNLP(N, self.model, self.limits, terminal)
             self._solvers[key] = (nlp, SQPSolver(nlp, max_iter=SQP_MAX_ITER, tol_opt=SQP_TOL_OPT,
-                                                 tol_feas=SQP_TOL_FEAS, hessian=SQP_HESSIAN))
+                                                 tol_feas=SQP_TOL_FEAS, hessian=SQP_HESSIAN,
+                                                 abandon=SQP_ABANDON,
+                                                 osqp_settings=QP_SETTINGS))
         return self._solvers[key]
 
     def problems(self, z0, length, goal):

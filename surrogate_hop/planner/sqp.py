@@ -359,6 +359,9 @@ class SQPSolver:
         Keep the BFGS matrix from one solve to the next (default ``True``).
     max_line_search : int, optional
         Cap on merit evaluations per line search.
+    abandon : (int, float), optional
+        ``(k, v)``: give up (status ``"abandoned"``) once ``k`` iterations
+        are done and the scaled constraint violation still exceeds ``v``.
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
         iteration ``problem.hessian(x, y_c)`` returns the dense Hessian of
@@ -378,13 +381,14 @@ class SQPSolver:
     def __init__(self, problem, *, max_iter=50, tol_opt=1e-6, tol_feas=1e-8,
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
-                 hessian="bfgs"):
+                 hessian="bfgs", abandon=None):
         n, m = int(problem.n), int(problem.m)
         if hessian not in ("bfgs", "exact"):
             raise SurrogateHopError(f"hessian must be 'bfgs' or 'exact', got {hessian!r}")
         if hessian == "exact" and not callable(getattr(problem, "hessian", None)):
             raise SurrogateHopError("hessian='exact' needs a problem.hessian(x, y_c) method")
         self.hessian_mode = hessian
+        self.abandon = abandon
         self.second_order_correction = True
         self.soc_accepted = 0   # second-order corrections that were taken
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
@@ -841,6 +845,12 @@ class SQPSolver:
         while status is None:
             if iterations == self.max_iter:
                 status = "max_iter"
+                break
+            if (self.abandon is not None and iterations >= self.abandon[0]
+                    and self._feasibility(c) > self.abandon[1]):
+                # a multi-start can afford to drop a start that is still far
+                # from feasible after this many iterations
+                status = "abandoned"
                 break
             iterations += 1
             relax = 0

@@ -38,7 +38,9 @@ def run_figure(result, path):
     ax.set_title(f"{rec['planner']} planner, horizon {rec['horizon']}: "
                  f"{len(steps)} steps, MCOT {rec['mcot']:.4f}, "
                  f"{'success' if rec['success'] else rec['status']}")
-    ax.set_aspect("equal", adjustable="datalim")
+    top = max([s["apex"][2] for s in steps] + [float(blocks[:, 2].max()) + 1.0])
+    ax.set_ylim(floor, top + 0.3)
+    ax.set_xlim(min(0.0, blocks[0, 0]) - 0.3, rec["terrain"]["length"] + 1.0)
     k = np.arange(1, len(steps) + 1)
     apex = np.array([s["apex"] for s in steps]) if steps else np.empty((0, 3))
     ctrl = np.array([s["control"] for s in steps]) if steps else np.empty((0, 3))

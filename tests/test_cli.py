@@ -1,0 +1,43 @@
+"""The command line: one-line errors with exit 2, and a real run record."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "surrogate_hop.cli", *args],
+                          capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+@pytest.mark.parametrize("args, words", [
+    (("run", "--terrain-file", "no-such-file.json"), "no-such-file.json"),
+    (("run", "--horizon", "-1"), "horizon"),
+    (("run", "--terrain", "flat", "--leg-length", "0"), "leg length"),
+    (("run", "--surrogate", "no-such-surrogate.h5"), "no-such-surrogate.h5"),
+])
+def test_bad_input_is_one_line_exit_2(tmp_path, args, words):
+    r = cli(*args, "--quiet", "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr
+    assert words in lines[0]
+
+
+def test_bad_terrain_json_is_one_line(tmp_path):
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps({"blocks": [[0, 1, 0], [0.5, 2, 0]], "length": 2}))
+    r = cli("run", "--terrain-file", str(f), "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_run_writes_the_record_and_figure(tmp_path):
+    r = cli("run", "--terrain", "flat", "--planner", "exact", "--json", "--quiet",
+            "--out", str(tmp_path / "flat"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    rec = json.loads(r.stdout)
+    assert rec["success"] and rec["planner"] == "exact"
+    assert json.loads((tmp_path / "flat" / "run.json").read_text()) == rec
+    assert (tmp_path / "flat" / "run.png").stat().st_size > 10_000
+    assert rec["realtime"]["leg_length_m"] == 1.0

@@ -75,6 +75,13 @@ def domain_rows(model, n, seed, near_faces=False):
     return dataset.sampling_to_inputs(S)
 
 
+def assert_close_to_fd(A, A_fd, rel=1e-6):
+    """Elementwise |A - A_fd| <= rel (1 + |A_fd|): the central differences
+    (step 1e-6) are good to about 1e-7 of that scale, even where d/dy_rel is
+    large (v_td small)."""
+    np.testing.assert_array_less(np.abs(A - A_fd), rel * (1 + np.abs(A_fd)))
+
+
 def central_difference(f, Q, h):
     """d f / d Q by central differences: shape (n, m, 5)."""
     cols = []
@@ -92,8 +99,7 @@ def central_difference(f, Q, h):
 def test_jacobian_matches_central_differences(shipped, near_faces):
     Q = domain_rows(shipped, 300, 1, near_faces)
     J = shipped.jacobian(Q)
-    J_fd = central_difference(shipped.predict, Q, 1e-6)
-    np.testing.assert_allclose(J, J_fd, rtol=1e-5, atol=2e-6 * (1 + np.abs(J_fd).max()))
+    assert_close_to_fd(J, central_difference(shipped.predict, Q, 1e-6))
 
 
 @pytest.mark.parametrize("near_faces", [False, True])
@@ -101,8 +107,30 @@ def test_margin_jacobian_matches_central_differences(shipped, near_faces):
     Q = domain_rows(shipped, 300, 2, near_faces)
     _, _, G, JG = shipped.evaluate(Q)
     np.testing.assert_allclose(G, shipped.margins_of(Q), rtol=0, atol=0)
-    JG_fd = central_difference(shipped.margins_of, Q, 1e-6)
-    np.testing.assert_allclose(JG, JG_fd, rtol=1e-5, atol=2e-6 * (1 + np.abs(JG_fd).max()))
+    assert_close_to_fd(JG, central_difference(shipped.margins_of, Q, 1e-6))
+
+
+def test_jacobian_of_a_fresh_fit(small):
+    """The same checks on a model fitted here (other cells, faces, degree)."""
+    model = small.surrogate
+    Q = domain_rows(model, 200, 8, near_faces=True)
+    _, J, _, JG = model.evaluate(Q)
+    assert_close_to_fd(J, central_difference(model.predict, Q, 1e-6))
+    assert_close_to_fd(JG, central_difference(model.margins_of, Q, 1e-6))
+
+
+def test_finite_and_smooth_below_the_touchdown_corner(shipped):
+    """Where y_rel - cos(theta) falls below V_FLOOR^2 / 2 (outside the box:
+    v_td < 0.01, down to no touchdown at all) v_td continues linearly in the
+    drop, so an optimiser that strays there still sees finite, C^1 values."""
+    theta = np.radians(12.0)
+    drops = np.array([-0.01, -1e-4, 0.0, 2e-5, 0.5 * smodel.V_FLOOR ** 2, 1e-4, 1e-3])
+    Q = np.array([[1.1, np.cos(theta) + d, theta, 2.0, 2.0] for d in drops])
+    Y, J, G, JG = shipped.evaluate(Q)
+    assert np.all(np.isfinite(Y)) and np.all(np.isfinite(J)) and np.all(np.isfinite(G))
+    assert_close_to_fd(J, central_difference(shipped.predict, Q, 1e-8), rel=1e-4)
+    np.testing.assert_array_equal(shipped.in_domain(Q),
+                                  drops >= 0.5 * shipped.domain.low[1] ** 2)
 
 
 def test_sampling_jacobian_matches_central_differences(shipped):
@@ -113,8 +141,7 @@ def test_sampling_jacobian_matches_central_differences(shipped):
     f_y = lambda S_: shipped.evaluate_sampling(S_)[0]
     f_g = lambda S_: shipped.evaluate_sampling(S_)[2]
     for A, f in ((J, f_y), (JG, f_g)):
-        A_fd = central_difference(f, S, 1e-6)
-        np.testing.assert_allclose(A, A_fd, rtol=1e-5, atol=2e-6 * (1 + np.abs(A_fd).max()))
+        assert_close_to_fd(A, central_difference(f, S, 1e-6))
 
 
 def test_evaluate_paths_agree(shipped):

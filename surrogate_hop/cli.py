@@ -32,8 +32,6 @@ def _cmd_run(args):
     else:
         terr = Terrain.generate(args.terrain, seed=args.seed)
         name = f"{args.terrain}-{args.seed}"
-    if args.baseline:
-        raise SurrogateHopError("--baseline (full-horizon optimisation) is not available yet")
     out = args.out or os.path.join("runs", name)
     os.makedirs(out, exist_ok=True)
     bar = None
@@ -47,9 +45,13 @@ def _cmd_run(args):
             bar.n = round(min(x, length), 2)
             bar.refresh()
 
-    result = planner.run(terr, planner=args.planner, horizon=args.horizon,
-                         surrogate=args.surrogate, leg_length=args.leg_length,
-                         progress=progress)
+    if args.baseline:
+        result = planner.run_baseline(terr, planner=args.planner, surrogate=args.surrogate,
+                                      leg_length=args.leg_length, progress=progress)
+    else:
+        result = planner.run(terr, planner=args.planner, horizon=args.horizon,
+                             surrogate=args.surrogate, leg_length=args.leg_length,
+                             progress=progress)
     if bar is not None:
         bar.close()
     rec = result.to_dict()
@@ -63,7 +65,8 @@ def _cmd_run(args):
     rt = rec["realtime"]
     ms = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{1e3 * v:.2f} ms"
     print(f"terrain      {name} (length {terr.length:g}, {len(terr.blocks)} blocks)")
-    print(f"planner      {args.planner}, horizon {args.horizon:g}")
+    print(f"planner      {args.planner}, "
+          + ("full-horizon baseline" if args.baseline else f"horizon {args.horizon:g}"))
     print(f"result       {'success' if result.success else 'FAILED: ' + rec['status']}, "
           f"{len(rec['steps'])} steps, distance {rec['distance']:.3f}")
     print(f"energy       {rec['energy']:.4f}   MCOT {rec['mcot']:.4f}")
@@ -139,7 +142,8 @@ def build_parser():
                    help="step model inside the planner (the plant is always the exact map)")
     p.add_argument("--horizon", type=float, default=4.0, help="preview distance (default 4)")
     p.add_argument("--baseline", action="store_true",
-                   help="full-horizon optimisation instead of receding horizon (not available yet)")
+                   help="full-horizon optimisation of the whole terrain at once (started from "
+                        "a receding-horizon run), executed with exact checks")
     p.add_argument("--surrogate", help="surrogate file (default: the shipped one)")
     p.add_argument("--leg-length", type=float, default=1.0,
                    help="leg length in metres, for the real-time budget (default 1)")

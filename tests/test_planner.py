@@ -122,3 +122,18 @@ def test_planner_reads_only_its_preview(model):
     rb = run(b, planner=model, horizon=4.0, max_steps=1)
     np.testing.assert_array_equal(ra.steps[0]["control"], rb.steps[0]["control"])
     np.testing.assert_array_equal(ra.steps[0]["next_apex"], rb.steps[0]["next_apex"])
+
+
+def test_full_horizon_baseline_on_flat_ground(model):
+    """One NLP over the whole terrain, started from the receding run, is at
+    least as cheap (it is a local refinement of a feasible start) and is
+    executed with every step checked."""
+    from surrogate_hop.planner import run_baseline
+    terr = Terrain.flat()
+    rh = run(terr, planner=model, horizon=4.0)
+    base = run_baseline(terr, planner=model, receding_result=rh)
+    assert base.success, base.status
+    assert base.baseline and len(base.steps) == len(rh.steps)
+    assert base.mcot <= rh.mcot * (1 + 1e-3)
+    assert all(s["check"] in ("ok", "repaired") for s in base.steps)
+    assert all(foothold_is_safe(terr, s["foothold"][0]) for s in base.steps)

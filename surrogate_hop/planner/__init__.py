@@ -7,9 +7,11 @@
 - ``horizon.py``   one replan: every N, every start, cheapest wins;
 - ``check.py``     the exact-map check (and repair) of the step to execute;
 - ``model.py``     the step models: surrogate and exact map;
-- ``receding.py``  the loop over apexes and the run record.
+- ``receding.py``  the loop over apexes and the run record;
+- ``baseline.py``  the full-horizon baseline (one NLP over the whole terrain).
 """
+from .baseline import run_baseline
 from .nlp import Limits
 from .receding import RunResult, run
 
-__all__ = ["Limits", "RunResult", "run"]
+__all__ = ["Limits", "RunResult", "run", "run_baseline"]

@@ -190,13 +190,15 @@ def foothold_boxes(view, seq):
     return view.safe_intervals()[list(seq)].copy()
 
 
-def sequence_of(view, footholds):
-    """Indices of the safe intervals holding ``footholds`` (None if any is not in one)."""
+def sequence_of(view, footholds, tol=1e-6):
+    """Indices of the safe intervals holding ``footholds`` (None if any is
+    farther than ``tol`` from every one)."""
     safe = view.safe_intervals()
     out = []
     for x in footholds:
-        k = int(np.searchsorted(safe[:, 0], x, side="right") - 1)
-        if k < 0 or x > safe[k, 1] + 1e-6:
+        gap = np.maximum(safe[:, 0] - x, x - safe[:, 1])
+        k = int(np.argmin(gap))
+        if gap[k] > tol:
             return None
         out.append(k)
     return tuple(out)

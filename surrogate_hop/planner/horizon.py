@@ -63,6 +63,7 @@ class Plan:
     time_s: float = 0.0
     tried: list = field(default_factory=list)
     fallback: bool = False   # candidates are near misses, not feasible plans
+    relaxed: bool = False    # feasible only without the apex band
 
     @property
     def best(self):
@@ -144,8 +145,27 @@ class HorizonPlanner:
         t0 = time.perf_counter()
         z0 = np.asarray(z0, dtype=float)
         terminal, target, Ns = self.problems(z0, length, goal)
-        v_range = (self.model.domain_low[1], self.model.domain_high[1])
         plan = Plan(candidates=[])
+        self._solve_all(plan, z0, view, terminal, target, Ns, goal)
+        if not plan.candidates:
+            # The apex band is a policy, not physics: when no plan keeps to
+            # it, solve once more without it before falling back on near misses.
+            relaxed = {k: v for k, v in target.items() if k not in ("xd_band", "y_rel_min")}
+            self._solve_all(plan, z0, view, terminal, relaxed, Ns, goal)
+            plan.relaxed = bool(plan.candidates)
+        plan.candidates.sort(key=lambda c: c.f)
+        if not plan.candidates and plan.tried:
+            # Nothing met the constraints: fall back on the nearest misses.
+            # Only their first step is used, and only if it passes the exact
+            # check; the next replan starts again from the real state.
+            plan.fallback = True
+            plan.candidates = sorted(plan.tried, key=lambda c: c.max_violation)[:FALLBACK_CANDIDATES]
+        plan.time_s = time.perf_counter() - t0
+        return plan
+
+    def _solve_all(self, plan, z0, view, terminal, target, Ns, goal):
+        """Every start of every N; usable solutions go to plan.candidates."""
+        v_range = (self.model.domain_low[1], self.model.domain_high[1])
         final_state = (goal[0], goal[1]) if terminal == FINAL else None
         for N in Ns:
             seqs = regions.sequences(z0, view, N, target["x"], self.limits, v_range,
@@ -175,15 +195,6 @@ class HorizonPlanner:
                 plan.tried.append(cand)
                 if cand.usable:
                     plan.candidates.append(cand)
-        plan.candidates.sort(key=lambda c: c.f)
-        if not plan.candidates and plan.tried:
-            # Nothing met the constraints: fall back on the nearest misses.
-            # Only their first step is used, and only if it passes the exact
-            # check; the next replan starts again from the real state.
-            plan.fallback = True
-            plan.candidates = sorted(plan.tried, key=lambda c: c.max_violation)[:FALLBACK_CANDIDATES]
-        plan.time_s = time.perf_counter() - t0
-        return plan
 
     def unpack(self, cand, z0):
         """Controls (N,3), footholds (N,), apexes (N+1,3) of a candidate."""

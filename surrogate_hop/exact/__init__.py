@@ -39,6 +39,18 @@ def _check_tolerances(beta, rtol, atol):
                                 "use rtol >= 1e-14")
 
 
+def as_input_rows(Q):
+    """Validate and convert input rows: a C-contiguous float64 array (n, 5)
+    with columns INPUT_COLUMNS (a single row of 5 is accepted)."""
+    Q = np.asarray(Q, dtype=np.float64)
+    if Q.ndim == 1 and Q.shape[0] == 5:
+        Q = Q[None, :]
+    if Q.ndim != 2 or Q.shape[1] != 5:
+        raise SurrogateHopError(f"Q must have shape (n, 5) with columns {INPUT_COLUMNS}, "
+                                f"got shape {Q.shape}")
+    return np.ascontiguousarray(Q)
+
+
 def step_flat_batch(Q, beta=BETA, rtol=RTOL, atol=ATOL, *, full=False, parallel=True):
     """Flat-contact step map over many inputs, in parallel over rows.
 
@@ -67,13 +79,7 @@ def step_flat_batch(Q, beta=BETA, rtol=RTOL, atol=ATOL, *, full=False, parallel=
         0 = ok, else a code of ``STATUS``.
     """
     _check_tolerances(beta, rtol, atol)
-    Q = np.asarray(Q, dtype=np.float64)
-    if Q.ndim == 1 and Q.shape[0] == 5:
-        Q = Q[None, :]
-    if Q.ndim != 2 or Q.shape[1] != 5:
-        raise SurrogateHopError(f"Q must have shape (n, 5) with columns {INPUT_COLUMNS}, "
-                                f"got shape {Q.shape}")
-    Q = np.ascontiguousarray(Q)
+    Q = as_input_rows(Q)
     out = np.empty((Q.shape[0], _sm.N_OUT))
     status = np.empty(Q.shape[0], dtype=np.int64)
     kernel = _sm.flat_step_batch_kernel if parallel else _sm.flat_step_serial_kernel

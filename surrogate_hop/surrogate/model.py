@@ -50,11 +50,12 @@ import numpy as np
 from numba import njit, prange
 
 from .. import dataset as _dataset
+from .. import exact
 from ..errors import SurrogateHopError
 
 FORMAT = "surrogate-hop-surrogate"    # root attribute "format" of every surrogate file
 FORMAT_VERSION = 1                    # bumped on any incompatible change of the layout
-INPUT_COLUMNS = ("xd", "y_rel", "theta", "Pb", "Pt")
+INPUT_COLUMNS = exact.INPUT_COLUMNS
 OUTPUT_COLUMNS = ("dx", "xd_next", "y_rel_next", "E")
 SAMPLING_COLUMNS = ("xd", "v_td", "theta", "Pb", "Pt")
 TARGET_COLUMNS = ("q_takeoff", "xd_takeoff", "yd_takeoff", "delta")
@@ -517,13 +518,7 @@ class Surrogate:
 
     # -- evaluation ----------------------------------------------------------
     def _check_rows(self, Q):
-        Q = np.asarray(Q, dtype=np.float64)
-        if Q.ndim == 1 and Q.shape[0] == 5:
-            Q = Q[None, :]
-        if Q.ndim != 2 or Q.shape[1] != 5:
-            raise SurrogateHopError(f"Q must have shape (n, 5) with columns {INPUT_COLUMNS}, "
-                                    f"got shape {Q.shape}")
-        return np.ascontiguousarray(Q)
+        return exact.as_input_rows(Q)
 
     def _run(self, Q, want_jac, sampling=False):
         n = Q.shape[0]

@@ -19,7 +19,7 @@ from ..errors import SurrogateHopError
 from . import check as chk
 from . import regions
 from .horizon import ARRIVAL_MARGIN, FEASIBLE_TOL, HorizonPlanner, QP_SETTINGS
-from .nlp import FINAL, NV, PB, PT, THETA, V, X, XC, XD, Y, HorizonNLP, Limits
+from .nlp import FINAL, NV, PB, PT, THETA, V, X, XC, Y, HorizonNLP, Limits
 from .receding import RunResult, make_model, run, step_record
 from .sqp import SQPSolver
 

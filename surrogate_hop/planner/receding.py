@@ -2,7 +2,6 @@
 the exact map, execute it on the exact map, repeat until x >= D.
 """
 import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np

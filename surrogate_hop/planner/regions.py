@@ -20,7 +20,6 @@ LAST_FOOT_TO_APEX = (0.4, 2.0)  # final apex ahead of the last foothold
 MAX_SEQUENCES = 12            # starts per N at most (the nearest-first ones)
 DEFAULT_CONTROLS = (np.radians(15.0), 1.0, 1.0)  # theta, Pb, Pt of a cold start
 CLEARANCE_REACH = 1.5        # blocks this far before a foothold's block can be under the foot
-ROLLOUT_FORCE = 2.0           # Pb = Pt of a rollout start (keeps the apex energy)
 
 
 def block_tops_of(view, intervals):
@@ -123,49 +122,6 @@ def cold_start(z0, view, N, x_end, ranges, v_range, final_state=None):
     y_before = np.concatenate([[y0], W[:-1, Y]])
     drop = y_before - heights - np.cos(W[:, THETA])
     W[:, V] = np.clip(np.sqrt(2 * np.maximum(drop, 0.0)), v_range[0], v_range[1])
-    return w
-
-
-def rollout_start(z0, view, N, x_end, ranges, model, limits, final_state=None):
-    """A dynamically consistent start: footholds spread inside their ranges,
-    each reached by choosing the leg angle (a bisection on the closed-form
-    foothold), the step itself simulated on the planning model with moderate
-    forces. Only the terminal condition is left for the SQP to meet.
-    """
-    v_lo, v_hi = model.domain_low[1], model.domain_high[1]
-    th_lo, th_hi = max(limits.theta[0], model.domain_low[2]), min(limits.theta[1], model.domain_high[2])
-    xd_lo, xd_hi = model.domain_low[0], model.domain_high[0]
-    x0 = z0[0]
-    ideal = x0 + (np.arange(N) + 0.5) * (x_end - x0) / N
-    feet = np.clip(ideal, ranges[:, 0], ranges[:, 1])
-    w = np.empty(N * NV)
-    W = w.reshape(N, NV)
-    x, xd, y = z0
-    S = np.empty((1, 5))
-    out = (np.empty((1, 4)), np.empty((1, 4, 5)), np.empty((1, 3)), np.empty((1, 3, 5)))
-    for i in range(N):
-        h = float(view.smooth_height(feet[i]))
-
-        def foothold(th):
-            v = np.sqrt(2 * max(y - h - np.cos(th), 0.5 * v_lo ** 2))
-            return x + xd * min(v, v_hi) + np.sin(th)
-
-        a, b = th_lo, th_hi
-        for _ in range(40):   # foothold(theta) increases with theta
-            mid = 0.5 * (a + b)
-            a, b = (mid, b) if foothold(mid) < feet[i] else (a, mid)
-        th = 0.5 * (a + b)
-        v = float(np.clip(np.sqrt(2 * max(y - h - np.cos(th), 0.0)), v_lo, v_hi))
-        S[0] = (np.clip(xd, xd_lo, xd_hi), v, th, ROLLOUT_FORCE, ROLLOUT_FORCE)
-        model.evaluate_into(S, *out)
-        step = out[0][0]
-        W[i, THETA], W[i, PB], W[i, PT] = th, ROLLOUT_FORCE, ROLLOUT_FORCE
-        W[i, XC] = x + S[0, 0] * v + np.sin(th)
-        W[i, V] = v
-        x, xd, y = x + step[0], step[1], h + step[2]
-        W[i, X], W[i, XD], W[i, Y] = x, xd, y
-    if final_state is not None:
-        W[-1, XD], W[-1, Y] = final_state
     return w
 
 

@@ -1,14 +1,21 @@
 """Multi-start over safe-region sequences: the planner's answer to the
 non-convex terrain cost.
 
-The terrain cost C(x_c) of the paper is smooth but has one valley per safe
-foothold interval, so a local method converges to whichever valley its
-start lies in. Rather than a mixed-integer program, the planner enumerates
-the few sequences of safe intervals the N footholds of the preview can
-visit (interval arithmetic on reachability and foothold spacing prunes the
-rest), starts one SQP in each, confines each foothold to the block top
-under its interval (the cost then does the paper's job of pushing it out of
-the edge margins), and keeps the cheapest converged solution.
+The terrain cost C(x_c) of the paper is smooth, but it has one valley per
+safe foothold interval, so a local method converges to whichever valley its
+start lies in. This module does not set up a mixed-integer program.
+Instead:
+
+1. It enumerates the few sequences of safe intervals that the N footholds
+   of the preview can visit. Interval arithmetic on reachability and
+   foothold spacing prunes the rest.
+2. One SQP is started in each sequence, with each foothold bounded to its
+   safe interval.
+3. The planner keeps the cheapest converged solution.
+
+Inside a start the cost is therefore zero at every feasible point. The
+paper's cost remains in the objective and in the figures, and the exact
+check of each executed step applies the same margins.
 """
 import numpy as np
 

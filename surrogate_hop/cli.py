@@ -104,6 +104,31 @@ def _cmd_fit(args):
     return 0
 
 
+def _cmd_compare(args):
+    import json
+    import os
+
+    from . import compare
+
+    os.makedirs(args.out, exist_ok=True)
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(f"... {msg}", file=sys.stderr))
+    terrains = [tuple(t.split(":")) for t in args.terrains]
+    try:
+        terrains = [(kind, int(seed)) for kind, seed in terrains]
+    except ValueError:
+        raise SurrogateHopError("terrains are kind:seed, e.g. stones:0 stairs:1") from None
+    result = compare.compare(terrains, args.scipy_replans, progress=log)
+    text = compare.format_tables(result)
+    print(text)
+    with open(os.path.join(args.out, "compare.json"), "w") as fh:
+        json.dump(result, fh, indent=1)
+    with open(os.path.join(args.out, "compare.md"), "w") as fh:
+        fh.write(text + "\n")
+    fig = compare.figure(result, os.path.join(args.out, "compare.png"))
+    print(f"\nwrote {os.path.join(args.out, 'compare.json')}, compare.md, {fig}")
+    return 0
+
+
 def _degree_range(text):
     try:
         if "-" in text:
@@ -191,6 +216,19 @@ def build_parser():
     p.add_argument("--force", action="store_true", help="overwrite an existing surrogate file")
     _add_common(p)
     p.set_defaults(func=_cmd_fit)
+    p = sub.add_parser(
+        "compare", help="accuracy against speed: exact map, surrogates, planners",
+        description="Step map: scipy, numba and surrogates (shipped, and degree 2 and 3 fitted "
+                    "on fresh samples): error on fresh exact points against time per step. "
+                    "Whole runs: surrogate against exact-map planner. Plain scipy: SLSQP on "
+                    "solve_ivp for a few replans. Prints tables, writes JSON, markdown and a figure.")
+    p.add_argument("--terrains", nargs="+", default=["stones:0", "stairs:1", "mixed:0"],
+                   help="kind:seed pairs for the whole runs (default stones:0 stairs:1 mixed:0)")
+    p.add_argument("--scipy-replans", type=int, default=2,
+                   help="plain-scipy replans to time, each several seconds (default 2; 0 skips)")
+    p.add_argument("--out", default="compare", help="output folder (default ./compare)")
+    _add_common(p)
+    p.set_defaults(func=_cmd_compare)
     return parser
 
 

@@ -18,6 +18,10 @@ FOOTHOLD_TOLERANCE = 1e-3  # a foothold this close to a safe interval is safe
 NEWTON_ITERATIONS = 4
 NEWTON_TOL = 1e-9
 FD_STEP = 1e-7
+# exact steps one check may integrate: the step, 4 Newton iterations of a
+# 3-control finite-difference Jacobian and a trial each (a foothold repair
+# takes at most 2 instead)
+EXACT_STEP_BUDGET = 1 + NEWTON_ITERATIONS * 4
 EXECUTABLE = ("ok", "repaired", "repaired_foothold", "deviates")  # checks a step may pass with
 FOOTHOLD_INSET = 0.01      # a repaired foothold lands this far inside its safe interval
 
@@ -83,21 +87,30 @@ def _foothold_theta(z0, theta0, target, terr, limits):
 def repair_foothold(z0, u0, foothold, terr, limits, beta=exact.BETA):
     """Move an unsafe first foothold to the nearest safe point by the leg
     angle alone (forces kept): the descent is closed form, so this is a
-    one-dimensional root solve on the real blocks."""
+    one-dimensional root solve on the real blocks.
+
+    Returns
+    -------
+    result : exact.StepResult or None
+    steps : int
+        Exact (integrated) steps spent: at most 2.
+    """
     safe = terr.safe_intervals()
     if safe.shape[0] == 0 or not np.isfinite(foothold):
-        return None
+        return None, 0
     near = np.clip(foothold, safe[:, 0] + FOOTHOLD_INSET, safe[:, 1] - FOOTHOLD_INSET)
     order = np.argsort(np.abs(near - foothold))
+    steps = 0
     for k in order[:2]:
         th = _foothold_theta(z0, u0[0], near[k], terr, limits)
         if th is None:
             continue
         u = np.array([th, u0[1], u0[2]])
         res = exact.step(z0, u, terr, beta)
+        steps += 1
         if res.success and foothold_is_safe(terr, res.foothold[0]):
-            return res
-    return None
+            return res, steps
+    return None, steps
 
 
 def check_step(z0, u0, z1, terr, limits, beta=exact.BETA, final=False, foothold=None):
@@ -115,15 +128,15 @@ def check_step(z0, u0, z1, terr, limits, beta=exact.BETA, final=False, foothold=
         from where it really lands), "unsafe_foothold" or an exact-map status
         name (not executable).
     evaluations : int
-        Exact steps spent.
+        Exact (integrated) steps spent, at most EXACT_STEP_BUDGET.
     """
     u = np.asarray(u0, dtype=float).copy()
     res = exact.step(z0, u, terr, beta)
     evals = 1
     if not res.success or not foothold_is_safe(terr, res.foothold[0]):
         target = foothold if foothold is not None else res.foothold[0]
-        fixed = repair_foothold(z0, u, target, terr, limits, beta)
-        evals += 1 + 2 * 50   # the step, and the touchdown bisections (closed form)
+        fixed, used = repair_foothold(z0, u, target, terr, limits, beta)
+        evals += used
         if fixed is None:
             return res, (res.status_name if not res.success else "unsafe_foothold"), evals
         return fixed, "repaired_foothold", evals

@@ -1,0 +1,256 @@
+"""Accuracy against speed: the exact map, its surrogates and the planners.
+
+``compare()`` measures three things side by side in one run:
+
+1. the step map: scipy's solve_ivp(DOP853), the numba map and polynomial
+   surrogates (the shipped one, and degree 2 and 3 fits on a fresh small
+   dataset): error on fresh exact samples against time per step;
+2. whole runs on fixed terrains: the surrogate planner against the exact-map
+   planner (arrived, MCOT, replan time, exact checks that needed repair);
+3. the plain-scipy version of the paper's method, a few replans only:
+   scipy.optimize.minimize(SLSQP) on the same NLP, with the step map
+   integrated by solve_ivp and differentiated by finite differences.
+"""
+import time
+
+import numpy as np
+
+from . import dataset, exact, surrogate
+from .exact import reference
+from .planner import run
+from .planner.horizon import HorizonPlanner
+from .planner.model import ExactModel, to_inputs
+from .planner.nlp import Limits
+from .terrain import Terrain
+
+FRESH_SEED = 7                 # Sobol seed of the fresh test points (the fit used 0)
+FIT_POINTS = 2 ** 17           # exact steps behind the low-degree comparison fits
+DEFAULT_TERRAINS = (("stones", 0), ("stairs", 1), ("mixed", 0))
+SCIPY_REPLANS = 2              # plain-scipy replans timed (each takes seconds)
+
+
+class ReferenceModel(ExactModel):
+    """The exact map as a user without this package would write it:
+    solve_ivp(DOP853) per row, central differences for the Jacobian."""
+
+    name = "scipy"
+
+    def _full(self, Ss):
+        Q = to_inputs(Ss)
+        out = np.full((Q.shape[0], 16), np.nan)
+        for i, q in enumerate(Q):
+            r = reference.step_flat(q, self.beta, self.rtol, self.atol)
+            if np.isfinite(r["l_min"]):
+                out[i, 4:7] = r["E_spring"], r["E_Pb"], r["E_Pt"]
+                out[i, 11] = r["foothold_offset"]
+                out[i, 12] = r["q_takeoff"]
+                # takeoff velocity from the apex it reaches (ascent is ballistic)
+                q_to = r["q_takeoff"]
+                yd = np.sqrt(max(2 * (r["y_rel_next"] - np.cos(q_to)), 0.0)) if np.isfinite(r["y_rel_next"]) else np.nan
+                out[i, 13], out[i, 14] = r["xd_next"], yd
+        self.exact_evaluations += Q.shape[0]
+        return out
+
+
+def _errors(Y, Yx):
+    e = np.abs(Y - Yx)
+    return {"rms": np.sqrt(np.mean(e ** 2, axis=0)).tolist(),
+            "p99": np.percentile(e, 99, axis=0).tolist(), "max": e.max(axis=0).tolist()}
+
+
+def _median_time(fn, repeats=3):
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def step_map_table(n=4096, n_scipy=200, progress=print):
+    """Errors on fresh exact samples and time per step for each method."""
+    sur = surrogate.load()
+    box = dataset.Box(sur.domain.low, sur.domain.high)
+    Q = box.to_inputs(dataset.design(n, FRESH_SEED, "sobol"))
+    Yx, st = exact.step_flat_batch(Q)
+    ok = (st == exact.OK) & sur.valid(Q)      # where the planner may use the models
+    rows = []
+    t_exact = _median_time(lambda: exact.step_flat_batch(Q, parallel=False)) / n
+    t = time.perf_counter()
+    Yr, _ = reference.step_flat_batch(Q[:n_scipy])
+    t_scipy = (time.perf_counter() - t) / n_scipy
+    okr = ok[:n_scipy]
+    rows.append({"method": "scipy solve_ivp(DOP853)", "time_per_step_s": t_scipy,
+                 **_errors(Yr[okr], Yx[:n_scipy][okr])})
+    rows.append({"method": "numba exact map", "time_per_step_s": t_exact,
+                 "rms": [0.0] * 4, "p99": [0.0] * 4, "max": [0.0] * 4})
+    progress(f"fitting degree 2 and 3 surrogates on {FIT_POINTS} fresh exact steps")
+    U = dataset.design(FIT_POINTS, FRESH_SEED + 1, "sobol")
+    Qf = box.to_inputs(U)
+    F, sf = exact.step_flat_batch(Qf, full=True)
+    stance = F[:, [12, 13, 14, 7, 9, 10]]
+    fitted = surrogate.fit_arrays(Qf, F[:, :4], sf, stance, box_low=box.low, box_high=box.high,
+                                  beta=exact.BETA, degrees=(2, 3), timing=False,
+                                  continuity=False)
+    models = [(f"surrogate degree {d} (same cells)", m) for d, m in sorted(fitted.models.items())]
+    models.append((f"surrogate degree {sur.degree} (shipped)", sur))
+    for name, m in models:
+        Y = m.predict(Q)
+        m.evaluate(Q[:64])
+        t_s = _median_time(lambda: m.evaluate(Q), 5) / n
+        rows.append({"method": name, "time_per_step_s": t_s, **_errors(Y[ok], Yx[ok])})
+    for r in rows:
+        r["speedup_vs_scipy"] = t_scipy / r["time_per_step_s"]
+    return rows
+
+
+def runs_table(terrains=DEFAULT_TERRAINS, progress=print):
+    """Whole runs, surrogate planner against exact-map planner."""
+    rows = []
+    for kind, seed in terrains:
+        terr = Terrain.generate(kind, seed=seed)
+        for planner in ("surrogate", "exact"):
+            progress(f"run {kind} seed {seed} with the {planner} planner")
+            r = run(terr, planner=planner)
+            t = r.plan_times()
+            rows.append({"terrain": kind, "seed": seed, "planner": planner,
+                         "arrived": bool(r.success), "status": r.status, "steps": len(r.steps),
+                         "mcot": r.mcot, "replan_median_s": float(np.median(t)),
+                         "replan_p99_s": float(np.percentile(t, 99)),
+                         "repairs": r.counters["repairs"],
+                         "exact_steps_per_replan": (r.counters["exact_evaluations_planning"]
+                                                    + r.counters["exact_evaluations_check"]) / max(len(r.steps), 1)})
+    exact_rows = {(r["terrain"], r["seed"]): r for r in rows if r["planner"] == "exact"}
+    for r in rows:
+        ref = exact_rows[(r["terrain"], r["seed"])]
+        r["mcot_vs_exact"] = (r["mcot"] / ref["mcot"] - 1) if (r["arrived"] and ref["arrived"]) else None
+    return rows
+
+
+def scipy_replans(k=SCIPY_REPLANS, progress=print):
+    """The paper's method in plain scipy: SLSQP on the same NLP over the
+    solve_ivp map, against this package's first replan, same states."""
+    from scipy.optimize import minimize
+
+    terr = Terrain.generate("stones", seed=0)
+    goal = (1.1, 1.2, 1.2)
+    rows = []
+    z = np.array([0.0, 1.1, 1.2])
+    for i in range(k):
+        view = terr.crop(z[0], z[0] + 4.0)
+        ours = HorizonPlanner(ExactModel(), Limits(), 4.0)
+        sur = HorizonPlanner(surrogate_model(), Limits(), 4.0)
+        t = time.perf_counter()
+        plan_s = sur.plan(z, view, terr.length, goal)
+        t_sur = time.perf_counter() - t
+        plan_e = ours.plan(z, view, terr.length, goal)
+        best = plan_e.best or plan_s.best
+        # SLSQP from the same start the package's best plan came from, N and sequence fixed
+        ref_planner = HorizonPlanner(ReferenceModel(), Limits(), 4.0)
+        nlp, _ = ref_planner.solver(best.N, best.terminal)
+        from .planner import regions
+        terminal, target, _ = ref_planner.problems(z, terr.length, goal)
+        nlp.set_problem(z, view, target, regions.foothold_boxes(view, best.sequence),
+                        regions.clearances(view, best.sequence))
+        seqs = dict(regions.sequences(z, view, best.N, target["x"], Limits(),
+                                      (nlp.model.domain_low[1], nlp.model.domain_high[1]),
+                                      final=terminal == "final"))
+        w0 = np.clip(regions.cold_start(z, view, best.N, target["x"], seqs[best.sequence],
+                                        (nlp.model.domain_low[1], nlp.model.domain_high[1])),
+                     nlp.xl, nlp.xu)
+        eq = nlp.cl == nlp.cu
+        cache = {}
+
+        def ev(w):
+            key = w.tobytes()
+            if key not in cache:
+                f, g, c, jd = nlp.evaluate(w)
+                J = np.zeros((nlp.m, nlp.n))
+                J[nlp.jac_rows, nlp.jac_cols] = jd
+                cache.clear()
+                cache[key] = (float(f), g.copy(), c.copy(), J)
+            return cache[key]
+
+        lo_rows = np.flatnonzero(~eq & np.isfinite(nlp.cl))
+        hi_rows = np.flatnonzero(~eq & np.isfinite(nlp.cu))
+        cons = [{"type": "eq", "fun": lambda w: ev(w)[2][eq] - nlp.cl[eq],
+                 "jac": lambda w: ev(w)[3][eq]},
+                {"type": "ineq", "fun": lambda w: np.concatenate(
+                    [ev(w)[2][lo_rows] - nlp.cl[lo_rows], nlp.cu[hi_rows] - ev(w)[2][hi_rows]]),
+                 "jac": lambda w: np.vstack([ev(w)[3][lo_rows], -ev(w)[3][hi_rows]])}]
+        progress(f"plain-scipy replan {i + 1}/{k} (SLSQP on solve_ivp; slow)")
+        t = time.perf_counter()
+        res = minimize(lambda w: ev(w)[0], w0, jac=lambda w: ev(w)[1], method="SLSQP",
+                       bounds=list(zip(nlp.xl, nlp.xu)), constraints=cons,
+                       options={"maxiter": 100, "ftol": 1e-8})
+        t_scipy = time.perf_counter() - t
+        rows.append({"apex": z.tolist(), "N": best.N, "scipy_time_s": t_scipy,
+                     "scipy_success": bool(res.success), "scipy_cost": float(res.fun),
+                     "surrogate_planner_time_s": t_sur,
+                     "surrogate_cost": float(plan_s.best.f) if plan_s.best else None,
+                     "exact_planner_time_s": plan_e.time_s,
+                     "exact_cost": float(plan_e.best.f) if plan_e.best else None})
+        z = exact.step(z, best.w[:3], terr).next_apex
+    return rows
+
+
+def surrogate_model():
+    from .planner.model import SurrogateModel
+    return SurrogateModel(surrogate.load())
+
+
+def compare(terrains=DEFAULT_TERRAINS, scipy_replan_count=SCIPY_REPLANS, progress=print):
+    """All three tables as one dict (see the module docstring)."""
+    return {"step_map": step_map_table(progress=progress),
+            "runs": runs_table(terrains, progress=progress),
+            "scipy_replans": scipy_replans(scipy_replan_count, progress=progress) if scipy_replan_count else []}
+
+
+def format_tables(result):
+    """The printed report (markdown tables)."""
+    out = ["Step map: error on fresh exact samples (where the planner may use the models) "
+           "and time per step", "",
+           "| method | time/step | x vs scipy | p99 dx | p99 xd_next | p99 y_rel_next | p99 E | max dx |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in result["step_map"]:
+        out.append(f"| {r['method']} | {1e6 * r['time_per_step_s']:.2f} us | "
+                   f"{r['speedup_vs_scipy']:,.0f} | " + " | ".join(f"{v:.1e}" for v in r["p99"])
+                   + f" | {r['max'][0]:.1e} |")
+    out += ["", "Whole runs (horizon 4)", "",
+            "| terrain | seed | planner | arrived | steps | MCOT | vs exact | replan median | replan p99 | repairs | exact steps/replan |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in result["runs"]:
+        vs = "-" if r["mcot_vs_exact"] is None else f"{100 * r['mcot_vs_exact']:+.2f}%"
+        out.append(f"| {r['terrain']} | {r['seed']} | {r['planner']} | "
+                   f"{r['arrived'] if r['arrived'] else r['status']} | {r['steps']} | {r['mcot']:.4f} | {vs} | "
+                   f"{1e3 * r['replan_median_s']:.0f} ms | {1e3 * r['replan_p99_s']:.0f} ms | "
+                   f"{r['repairs']} | {r['exact_steps_per_replan']:.1f} |")
+    if result["scipy_replans"]:
+        out += ["", "Plain scipy (SLSQP on solve_ivp, one start) against this package's replan, same apex",
+                "", "| apex x | N | scipy time | scipy cost | exact planner time | surrogate planner time | x faster (surrogate vs scipy) |",
+                "| --- | --- | --- | --- | --- | --- | --- |"]
+        for r in result["scipy_replans"]:
+            out.append(f"| {r['apex'][0]:.2f} | {r['N']} | {r['scipy_time_s']:.1f} s | "
+                       f"{r['scipy_cost']:.4f} ({'ok' if r['scipy_success'] else 'not converged'}) | "
+                       f"{1e3 * r['exact_planner_time_s']:.0f} ms | {1e3 * r['surrogate_planner_time_s']:.0f} ms | "
+                       f"{r['scipy_time_s'] / r['surrogate_planner_time_s']:.0f} |")
+    return "\n".join(out)
+
+
+def figure(result, path):
+    """Error (p99 of dx) against time per step, one point per method."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for r in result["step_map"]:
+        err = max(r["p99"][0], 1e-16)
+        ax.loglog(1e6 * r["time_per_step_s"], err, "o")
+        ax.annotate(r["method"], (1e6 * r["time_per_step_s"], err), fontsize=7,
+                    xytext=(4, 4), textcoords="offset points")
+    ax.set_xlabel("time per step [us]")
+    ax.set_ylabel("p99 |dx error| (exact = 1e-16 floor)")
+    ax.set_title("step map: accuracy against speed")
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -146,7 +146,7 @@ def _degree_range(text):
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="surrogate-hop",
-        description="Real-time receding-horizon planning for a 2D point-mass hopper on "
+        description="Fast receding-horizon planning for a 2D point-mass hopper on "
                     "stepping stones and stairs: exact numba step map, polynomial "
                     "surrogates, SQP on OSQP.")
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")

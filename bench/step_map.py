@@ -22,15 +22,6 @@ def inputs(n, seed):
     return rng.uniform(lo, hi, size=(n, 5))
 
 
-def median_time(fn, repeats):
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
-
-
 def cold_start_time(code):
     """Wall time of a fresh interpreter running ``code`` (warm numba cache)."""
     t = time.perf_counter()
@@ -52,6 +43,7 @@ def main():
     exact.step_flat_batch(Q[:4])
     exact.step_flat_batch(Q[:4], parallel=False)
     first_call = time.perf_counter() - t0
+    from surrogate_hop.compare import median_time  # after the start-up measurement
 
     t_serial = median_time(lambda: exact.step_flat_batch(Q, parallel=False), args.repeats)
     t_par = median_time(lambda: exact.step_flat_batch(Q, parallel=True), args.repeats)

@@ -58,7 +58,8 @@ def _errors(Y, Yx):
             "p99": np.percentile(e, 99, axis=0).tolist(), "max": e.max(axis=0).tolist()}
 
 
-def _median_time(fn, repeats=3):
+def median_time(fn, repeats=3):
+    """Median wall time of ``repeats`` calls of ``fn`` (shared machines are noisy)."""
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -75,7 +76,7 @@ def step_map_table(n=4096, n_scipy=200, progress=print):
     Yx, st = exact.step_flat_batch(Q)
     ok = (st == exact.OK) & sur.valid(Q)      # where the planner may use the models
     rows = []
-    t_exact = _median_time(lambda: exact.step_flat_batch(Q, parallel=False)) / n
+    t_exact = median_time(lambda: exact.step_flat_batch(Q, parallel=False)) / n
     t = time.perf_counter()
     Yr, _ = reference.step_flat_batch(Q[:n_scipy])
     t_scipy = (time.perf_counter() - t) / n_scipy
@@ -97,7 +98,7 @@ def step_map_table(n=4096, n_scipy=200, progress=print):
     for name, m in models:
         Y = m.predict(Q)
         m.evaluate(Q[:64])
-        t_s = _median_time(lambda: m.evaluate(Q), 5) / n
+        t_s = median_time(lambda: m.evaluate(Q), 5) / n
         rows.append({"method": name, "time_per_step_s": t_s, **_errors(Y[ok], Yx[ok])})
     for r in rows:
         r["speedup_vs_scipy"] = t_scipy / r["time_per_step_s"]

@@ -150,12 +150,11 @@ def scipy_replans(k=SCIPY_REPLANS, progress=print):
         ref_planner = HorizonPlanner(ReferenceModel(), Limits(), 4.0)
         nlp, _ = ref_planner.solver(best.N, best.terminal)
         from .planner import regions
-        terminal, target, _ = ref_planner.problems(z, terr.length, goal)
+        _, target, _ = ref_planner.problems(z, terr.length, goal)
         nlp.set_problem(z, view, target, regions.foothold_boxes(view, best.sequence),
                         regions.clearances(view, best.sequence))
         seqs = dict(regions.sequences(z, view, best.N, target["x"], Limits(),
-                                      (nlp.model.domain_low[1], nlp.model.domain_high[1]),
-                                      final=terminal == "final"))
+                                      (nlp.model.domain_low[1], nlp.model.domain_high[1])))
         w0 = np.clip(regions.cold_start(z, view, best.N, target["x"], seqs[best.sequence],
                                         (nlp.model.domain_low[1], nlp.model.domain_high[1])),
                      nlp.xl, nlp.xu)

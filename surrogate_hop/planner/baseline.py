@@ -106,7 +106,7 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
             status = check
             break
         counters["repairs"] += check != "ok"
-        steps.append(step_record(z, step, None, solve_time if i == 0 else None, check, N - i))
+        steps.append(step_record(z, step, solve_time if i == 0 else None, check, N - i))
         z = step.next_apex.copy()
         if progress is not None:
             progress(z[0], terr.length)

@@ -168,8 +168,7 @@ class HorizonPlanner:
         v_range = (self.model.domain_low[1], self.model.domain_high[1])
         final_state = (goal[0], goal[1]) if terminal == FINAL else None
         for N in Ns:
-            seqs = regions.sequences(z0, view, N, target["x"], self.limits, v_range,
-                                     final=terminal == FINAL)
+            seqs = regions.sequences(z0, view, N, target["x"], self.limits, v_range)
             if not seqs:
                 continue
             starts = {seq: (regions.cold_start(z0, view, N, target["x"], r, v_range, final_state), False)

@@ -96,7 +96,7 @@ def make_model(planner, surrogate=None, beta=exact.BETA):
     raise SurrogateHopError(f"unknown planner {planner!r}: use 'surrogate' or 'exact'")
 
 
-def step_record(z0, res, cand, plan_time, check, planner_N):
+def step_record(z0, res, plan_time, check, planner_N):
     return {
         "apex": [float(v) for v in z0],
         "control": [float(v) for v in res.control],
@@ -187,7 +187,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         counters["fallbacks"] += rank > 0
         counters["infeasible_plans"] += plan.fallback
         hp.previous = cand
-        steps.append(step_record(z, res, cand, plan.time_s, check, cand.N))
+        steps.append(step_record(z, res, plan.time_s, check, cand.N))
         steps[-1]["plan_feasible"] = not plan.fallback
         z = res.next_apex.copy()
         if progress is not None:

@@ -52,7 +52,7 @@ def first_foothold_range(z0, height, limits, v_range):
     return reach.min() - 0.05, reach.max() + 0.05
 
 
-def sequences(z0, view, N, x_end, limits, v_range, final=False):
+def sequences(z0, view, N, x_end, limits, v_range):
     """Sequences of safe intervals for N footholds, with their feasible ranges.
 
     Returns

@@ -15,8 +15,7 @@ import numpy as np
 
 from ..dataset import inputs_to_sampling
 from ..errors import SurrogateHopError
-from .model import (MARGIN_COLUMNS, N_TARGET, OUTPUT_COLUMNS, SAMPLING_COLUMNS,
-                    TARGET_COLUMNS, Box, Surrogate)
+from .model import MARGIN_COLUMNS, N_TARGET, OUTPUT_COLUMNS, SAMPLING_COLUMNS, Box, Surrogate
 
 # Defaults, measured on 1M Sobol samples of the package's box (fit/README.md).
 DEFAULT_CELLS = (5, 5, 3, 3, 2)   # cells along (xd, v_td, theta, Pb, Pt): the error

@@ -150,7 +150,7 @@ def scipy_replans(k=SCIPY_REPLANS, progress=print):
         ref_planner = HorizonPlanner(ReferenceModel(), Limits(), 4.0)
         nlp, _ = ref_planner.solver(best.N, best.terminal)
         from .planner import regions
-        _, target, _ = ref_planner.problems(z, terr.length, goal)
+        _, target, _ = ref_planner.problems(z, view, terr.length, goal)
         nlp.set_problem(z, view, target, regions.foothold_boxes(view, best.sequence),
                         regions.clearances(view, best.sequence))
         seqs = dict(regions.sequences(z, view, best.N, target["x"], Limits(),

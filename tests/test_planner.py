@@ -6,11 +6,15 @@ import pytest
 
 from surrogate_hop.planner import regions
 from surrogate_hop.planner.check import foothold_is_safe
+from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
+                                           RELAXED_BAND_SCALE,
+                                           TERMINAL_REACH, TERMINAL_SPEED_BAND,
+                                           HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
 from surrogate_hop.planner.nlp import FINAL, RECEDING, HorizonNLP, Limits
 from surrogate_hop.planner.receding import run
 from surrogate_hop.planner.sqp import SQPSolver
-from surrogate_hop.terrain import Terrain
+from surrogate_hop.terrain import EDGE_MARGIN, Terrain
 
 LIM = Limits()
 
@@ -137,3 +141,50 @@ def test_full_horizon_baseline_on_flat_ground(model):
     assert base.mcot <= rh.mcot * (1 + 1e-3)
     assert all(s["check"] in ("ok", "repaired") for s in base.steps)
     assert all(foothold_is_safe(terr, s["foothold"][0]) for s in base.steps)
+
+
+def test_receding_target_stops_short_of_an_unseen_far_side(model):
+    """Where the preview ends in a ditch, the plan must reach TERMINAL_REACH
+    past the last safe foothold it shows, not the end of the preview."""
+    hp = HorizonPlanner(model, LIM, 4.0)
+    goal = (1.1, 1.2, 1.2)
+    terr = Terrain([[0.0, 2.5, 0.0], [5.0, 22.0, 0.0]])
+    terminal, target, Ns = hp.problems(np.array([0.0, 1.1, 1.2]), terr.crop(0.0, 4.0),
+                                       terr.length, goal)
+    assert terminal == RECEDING
+    assert target["x"] == pytest.approx(2.5 - EDGE_MARGIN + TERMINAL_REACH)
+    assert Ns == LIM.steps_for(target["x"])
+    _, target, Ns = hp.problems(np.array([0.0, 1.1, 1.2]), Terrain.flat().crop(0.0, 4.0),
+                                22.0, goal)
+    assert target["x"] == 4.0 and Ns == LIM.steps_for(4.0)
+
+
+def test_plan_keeps_apexes_in_the_band_and_ends_near_the_goal_speed():
+    from surrogate_hop.planner.receding import make_model
+    hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
+    # from 1.25, a plan free at its end would finish at the band's top (1.3)
+    terr = Terrain.generate("stairs", seed=2)
+    z0 = np.array([0.0, 1.25, 1.2])
+    plan = hp.plan(z0, terr.crop(0.0, 4.0), terr.length, (1.1, 1.2, 1.2))
+    assert plan.candidates and not plan.fallback and not plan.relaxed
+    _, _, apexes = hp.unpack(plan.best, z0)
+    tol = 1e-6
+    assert np.all(np.abs(apexes[1:, 1] - 1.1) <= APEX_SPEED_BAND + tol)
+    assert abs(apexes[-1, 1] - 1.1) <= TERMINAL_SPEED_BAND + tol
+    ground = terr.smooth_height(apexes[1:, 0])
+    assert np.all(apexes[1:, 2] - ground >= 1.2 - APEX_HEIGHT_BAND - tol)
+
+
+def test_relaxed_plan_keeps_to_the_widened_band():
+    """From an apex faster than the band allows, no plan fits the band; the
+    re-solve widens it (RELAXED_BAND_SCALE) instead of dropping it."""
+    from surrogate_hop.planner.receding import make_model
+    hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
+    z0 = np.array([0.0, 1.6, 1.2])
+    plan = hp.plan(z0, Terrain.flat().crop(0.0, 4.0), 22.0, (1.1, 1.2, 1.2))
+    assert plan.relaxed and not plan.fallback
+    _, _, apexes = hp.unpack(plan.best, z0)
+    k, tol = RELAXED_BAND_SCALE, 1e-6
+    assert np.all(np.abs(apexes[1:, 1] - 1.1) <= k * APEX_SPEED_BAND + tol)
+    assert abs(apexes[-1, 1] - 1.1) <= k * TERMINAL_SPEED_BAND + tol
+    assert np.all(apexes[1:, 2] >= 1.2 - k * APEX_HEIGHT_BAND - tol)

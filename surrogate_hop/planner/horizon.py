@@ -31,8 +31,15 @@ SQP_TOL_FEAS = 1e-9
 # height above the ground under it at least the start's less APEX_HEIGHT_BAND.
 APEX_SPEED_BAND = 0.25
 APEX_HEIGHT_BAND = 0.1
+# The last apex of a receding plan ends nearer the goal speed still: without
+# it, plans ride the top of the band (energy per distance falls with speed)
+# and the final window, which must bring the hopper back to the start speed
+# within one preview, opens at a speed it cannot shed in time.
+TERMINAL_SPEED_BAND = 0.1
+RELAXED_BAND_SCALE = 2.0   # the bands' widening when no plan fits them
 FALLBACK_CANDIDATES = 3  # near-miss plans whose first step may be tried when none is feasible
 ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2)
+TERMINAL_REACH = 1.0   # a receding plan may end this far past the last safe foothold it sees
 SQP_HESSIAN = "exact"  # Newton-SQP on the model's second derivatives (see nlp.py)
 
 
@@ -63,7 +70,7 @@ class Plan:
     time_s: float = 0.0
     tried: list = field(default_factory=list)
     fallback: bool = False   # candidates are near misses, not feasible plans
-    relaxed: bool = False    # feasible only without the apex band
+    relaxed: bool = False    # feasible only in the widened apex band
 
     @property
     def best(self):
@@ -96,12 +103,25 @@ class HorizonPlanner:
                                                  osqp_settings=QP_SETTINGS))
         return self._solvers[key]
 
-    def problems(self, z0, length, goal):
-        """(terminal, target, [N ...]) for the apex z0 on a terrain of ``length``."""
+    def problems(self, z0, view, length, goal):
+        """(terminal, target, [N ...]) for the apex z0 on a terrain of ``length``.
+
+        A receding plan must reach the end of the preview, x_0 + d, or, when
+        the preview ends in a ditch or on a block it cuts short (its cut end
+        is an edge), TERMINAL_REACH past the last safe foothold it shows: no
+        step can land beyond that, and stretching the plan to x_0 + d over
+        the unseen part forces low, fast apexes from which the next stone
+        may be out of reach.
+        """
         x0 = z0[0]
         if x0 + self.horizon < length:
-            return (RECEDING, dict(self._band(goal), x=x0 + self.horizon),
-                    self.limits.steps_for(self.horizon))
+            x_end = x0 + self.horizon
+            safe = view.safe_intervals()
+            if safe.shape[0]:
+                x_end = min(x_end, max(safe[-1, 1] + TERMINAL_REACH,
+                                       x0 + self.limits.step_length[0]))
+            return (RECEDING, dict(self._band(goal), x=x_end),
+                    self.limits.steps_for(x_end - x0))
         remaining = max(length - x0, 1e-3)
         d_min, d_max = self.limits.step_length
         lo = max(1, int(np.ceil(remaining / d_max - 1e-9)))
@@ -112,9 +132,12 @@ class HorizonPlanner:
         return FINAL, target, list(range(lo, min(hi, lo + 2) + 1))
 
     @staticmethod
-    def _band(goal):
-        return {"xd_band": (goal[0] - APEX_SPEED_BAND, goal[0] + APEX_SPEED_BAND),
-                "y_rel_min": goal[2] - APEX_HEIGHT_BAND}
+    def _band(goal, scale=1.0):
+        """The apex band around the goal (the start apex), widened by ``scale``."""
+        speed, last = scale * APEX_SPEED_BAND, scale * TERMINAL_SPEED_BAND
+        return {"xd_band": (goal[0] - speed, goal[0] + speed),
+                "y_rel_min": goal[2] - scale * APEX_HEIGHT_BAND,
+                "xd_last_band": (goal[0] - last, goal[0] + last)}
 
     def _shifted(self, N, terminal, target):
         """The previous plan moved on by one step, as a start for N steps."""
@@ -144,13 +167,16 @@ class HorizonPlanner:
         """Solve every start for every N and return the usable candidates."""
         t0 = time.perf_counter()
         z0 = np.asarray(z0, dtype=float)
-        terminal, target, Ns = self.problems(z0, length, goal)
+        terminal, target, Ns = self.problems(z0, view, length, goal)
         plan = Plan(candidates=[])
         self._solve_all(plan, z0, view, terminal, target, Ns, goal)
         if not plan.candidates:
             # The apex band is a policy, not physics: when no plan keeps to
-            # it, solve once more without it before falling back on near misses.
-            relaxed = {k: v for k, v in target.items() if k not in ("xd_band", "y_rel_min")}
+            # it, solve once more in a wider band before falling back on near
+            # misses. (Dropping the band altogether lets the plan buy
+            # feasibility now with fast, low apexes that strand the hopper a
+            # few steps later.)
+            relaxed = dict(target, **self._band(goal, RELAXED_BAND_SCALE))
             self._solve_all(plan, z0, view, terminal, relaxed, Ns, goal)
             plan.relaxed = bool(plan.candidates)
         plan.candidates.sort(key=lambda c: c.f)

@@ -36,8 +36,11 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
                 horizon.py): a recoverable set (see there);
 - terminal      x_N >= x_0 + d (receding horizon: the plan covers the
                 preview; the paper asks x_N = x_0 + d, which on stepping stones
-                often puts the last apex where no hop can end),
-                around the goal speed (TERMINAL_SPEED_BAND in horizon.py),
+                often puts the last apex where no hop can end; where the
+                preview ends in a ditch, a little past its last safe
+                foothold instead: TERMINAL_REACH in horizon.py),
+                the last apex's speed near the goal speed
+                (TERMINAL_SPEED_BAND in horizon.py),
                 or, where the preview reaches the end, x_N >= D,
                 xd_N = xd_goal, y_N = y_goal.
 
@@ -238,6 +241,10 @@ class HorizonNLP:
             b = NV * i + XD
             self.xl[b] = max(self._xd_domain[i][0], lo)
             self.xu[b] = min(self._xd_domain[i][1], hi)
+        if self.terminal == RECEDING and "xd_last_band" in target:
+            b = NV * (self.N - 1) + XD
+            lo, hi = target["xd_last_band"]
+            self.xl[b], self.xu[b] = max(self.xl[b], lo), min(self.xu[b], hi)
         if self.terminal == FINAL:
             # the apexes before the last stay far enough behind the end of the
             # terrain that one more step still has a foothold on it

@@ -2,11 +2,15 @@
 exact-map planner, on the same terrains in one run.
 
     python bench/planner.py [--seeds 0 1 2] [--kinds stones stairs mixed] [--planners surrogate exact]
+    python bench/planner.py --seeds $(seq 0 49) --planners surrogate --json runs.json
 
 Prints one row per run and a summary per planner (success, MCOT, replan
-time median / p99, exact checks that needed repair), as markdown.
+time median / p99, exact checks that needed repair), as markdown; --json
+also writes every run's numbers (after each run, so an interrupted
+benchmark keeps what it measured).
 """
 import argparse
+import json
 import os
 import platform
 import time
@@ -23,7 +27,9 @@ def main():
     ap.add_argument("--kinds", nargs="+", default=["stones", "stairs", "mixed"])
     ap.add_argument("--planners", nargs="+", default=["surrogate", "exact"])
     ap.add_argument("--horizon", type=float, default=4.0)
+    ap.add_argument("--json", help="write every run's numbers here")
     args = ap.parse_args()
+    records = []
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}")
@@ -45,6 +51,14 @@ def main():
                 s["times"] += list(times)
                 if res.success:
                     s["mcot"].append(res.mcot)
+                records.append({"kind": kind, "seed": seed, "planner": name,
+                                "success": bool(res.success), "status": res.status,
+                                "steps": len(res.steps), "mcot": res.mcot,
+                                "plan_times_s": [float(t) for t in times],
+                                "counters": res.counters, "wall_s": wall})
+                if args.json:
+                    with open(args.json, "w") as fh:
+                        json.dump(records, fh, indent=1)
                 print(f"| {kind} | {seed} | {name} | {res.success if res.success else res.status} | "
                       f"{len(res.steps)} | {res.mcot:.4f} | {1e3 * np.median(times):.1f} ms | "
                       f"{1e3 * np.percentile(times, 99):.1f} ms | {res.counters['repairs']} | "

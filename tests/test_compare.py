@@ -8,6 +8,9 @@ import pytest
 
 from surrogate_hop.planner import run
 from surrogate_hop.planner.check import EXACT_STEP_BUDGET
+from surrogate_hop.planner.horizon import HorizonPlanner
+from surrogate_hop.planner.nlp import XC, Limits
+from surrogate_hop.planner.receding import make_model
 from surrogate_hop.terrain import Terrain
 
 MCOT_MARGIN = 0.01   # the surrogate planner's MCOT within 1 % of the exact planner's
@@ -36,9 +39,6 @@ def test_surrogate_replan_cost_matches_exact(kind, seed):
     """The same replan (state, preview, N and safe-region sequence) solved on
     the surrogate and on the exact map: the optima agree to PLAN_COST_MARGIN
     in cost, and their first footholds within millimetres."""
-    from surrogate_hop.planner.horizon import HorizonPlanner
-    from surrogate_hop.planner.nlp import Limits
-    from surrogate_hop.planner.receding import make_model
     terr = Terrain.generate(kind, seed=seed)
     z0 = np.array([0.0, 1.1, 1.2 + terr.blocks[0, 2]])
     goal = (1.1, z0[2], 1.2)
@@ -51,8 +51,7 @@ def test_surrogate_replan_cost_matches_exact(kind, seed):
     for c in common:
         e = best[(c.N, c.sequence)]
         assert abs(c.f / e.f - 1) <= PLAN_COST_MARGIN
-        foot_s, foot_e = c.w[3], e.w[3]          # first foothold (nlp.XC)
-        assert abs(foot_s - foot_e) <= 5e-3
+        assert abs(c.w[XC] - e.w[XC]) <= 5e-3    # the first foothold
 
 
 def test_surrogate_planner_exact_step_budget(flat_runs):

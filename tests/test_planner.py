@@ -12,7 +12,7 @@ from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
                                            HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
 from surrogate_hop.planner.nlp import FINAL, RECEDING, HorizonNLP, Limits
-from surrogate_hop.planner.receding import run
+from surrogate_hop.planner.receding import make_model, run
 from surrogate_hop.planner.sqp import SQPSolver
 from surrogate_hop.terrain import EDGE_MARGIN, Terrain
 
@@ -160,7 +160,6 @@ def test_receding_target_stops_short_of_an_unseen_far_side(model):
 
 
 def test_plan_keeps_apexes_in_the_band_and_ends_near_the_goal_speed():
-    from surrogate_hop.planner.receding import make_model
     hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
     # from 1.25, a plan free at its end would finish at the band's top (1.3)
     terr = Terrain.generate("stairs", seed=2)
@@ -178,7 +177,6 @@ def test_plan_keeps_apexes_in_the_band_and_ends_near_the_goal_speed():
 def test_relaxed_plan_keeps_to_the_widened_band():
     """From an apex faster than the band allows, no plan fits the band; the
     re-solve widens it (RELAXED_BAND_SCALE) instead of dropping it."""
-    from surrogate_hop.planner.receding import make_model
     hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
     z0 = np.array([0.0, 1.6, 1.2])
     plan = hp.plan(z0, Terrain.flat().crop(0.0, 4.0), 22.0, (1.1, 1.2, 1.2))

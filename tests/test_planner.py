@@ -11,7 +11,7 @@ from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
                                            TERMINAL_REACH, TERMINAL_SPEED_BAND,
                                            HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
-from surrogate_hop.planner.nlp import FINAL, RECEDING, HorizonNLP, Limits
+from surrogate_hop.planner.nlp import FINAL, RECEDING, XC, HorizonNLP, Limits
 from surrogate_hop.planner.receding import make_model, run
 from surrogate_hop.planner.sqp import SQPSolver
 from surrogate_hop.terrain import EDGE_MARGIN, Terrain
@@ -79,6 +79,27 @@ def test_nlp_derivatives_match_finite_differences(model, terminal, stair_down):
         wm[k] -= e
         np.testing.assert_allclose((grad_lagrangian(wp) - grad_lagrangian(wm)) / (2 * e),
                                    H[:, k], atol=2e-3 * max(1.0, np.abs(H).max()))
+
+
+def test_terrain_curvature_is_taken_inside_the_foothold_bounds(model):
+    # A foothold on the edge of its safe interval (a common optimum): the
+    # terrain cost is zero on the interval and ramps up just outside, and C
+    # is only C^1 there. The Hessian must see the inside (zero curvature);
+    # a central difference straddling the edge reads the ramp's 1e4.
+    nlp, w = nlp_at(model, RECEDING)
+    w = np.clip(w, nlp.xl, nlp.xu)
+    k = XC                       # the first foothold
+    w[k] = nlp.xu[k]
+    H = nlp.hessian(w, np.zeros(nlp.m))
+    e = 1e-5
+    inside, outside = w.copy(), w.copy()
+    inside[k] -= e
+    outside[k] += e
+    g0 = nlp.evaluate(w)[1][k]
+    g_in = nlp.evaluate(inside)[1][k]
+    g_out = nlp.evaluate(outside)[1][k]
+    assert H[k, k] == pytest.approx((g0 - g_in) / e, abs=1e-6)
+    assert (g_out - g_in) / (2 * e) > 1e3          # what a straddling difference sees
 
 
 def test_newton_sqp_solves_a_cold_start(model):

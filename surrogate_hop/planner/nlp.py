@@ -50,7 +50,8 @@ piecewise cubics, evaluated by a numba kernel).
 
 Second derivatives (for the SQP's Newton mode) are assembled per step from
 the model's Hessians in S (which is linear in w), the closed-form curvature
-of the foothold and touchdown rows, and C'' by a difference of C'. Terms in
+of the foothold and touchdown rows, and C'' by a difference of C' taken inside
+the foothold's bounds (C is only C^1 at a safe interval's edge). Terms in
 h'' are left out: h is exactly flat on every block top, where footholds are
 confined, and bends only inside the edge margins.
 """
@@ -394,11 +395,17 @@ class HorizonNLP:
         qc = [C_X0, C_XD0, THETA]
         Hel[:, np.array(qc)[:, None], np.array(qc)[None, :]] -= wc[:, None, None] * q
         Hel[:, THETA, THETA] += wc * ct
-        # terrain cost curvature, by a central difference of C'
+        # terrain cost curvature, by a difference of C' inside the foothold's
+        # bounds: C is C^1 only, and at a bound on a safe interval's edge (a
+        # common optimum) a central difference would pick up the ramp's
+        # curvature outside it, a spurious 1e4 that no feasible point sees
         cb, ccoef = self._pp[2], self._pp[3]
         for i in range(N):
-            xc, e = W[i, XC], 1e-6
-            Hel[i, XC, XC] += (ppval(cb, ccoef, xc + e, 1) - ppval(cb, ccoef, xc - e, 1)) / (2 * e)
+            k = NV * i + XC
+            lo = max(W[i, XC] - 1e-6, self.xl[k])
+            hi = min(W[i, XC] + 1e-6, self.xu[k])
+            if hi > lo:
+                Hel[i, XC, XC] += (ppval(cb, ccoef, hi, 1) - ppval(cb, ccoef, lo, 1)) / (hi - lo)
         H = self.H
         H[:] = 0.0
         gE = np.zeros(self.n)   # gradient of sum E_i, for the 1/dist coupling

@@ -372,6 +372,44 @@ def test_inconsistent_constraints_report_infeasible():
     assert res.max_violation > 0.1
 
 
+def _stalling_problem():
+    # x0 >= 1 and x0 <= 0 again, now beside a Rosenbrock valley in (x1, x2):
+    # only theta = 0 is ever consistent, yet each step still lowers the
+    # objective, so nothing but the stall rule ends the solve early.
+    def fun(x):
+        r = 1.0 - x[1]
+        s = x[2] - x[1] ** 2
+        f = r * r + 100.0 * s * s
+        g = np.array([0.0, -2.0 * r - 400.0 * x[1] * s, 200.0 * s])
+        return f, g, np.array([x[0], x[0]]), np.array([[1.0, 0, 0], [1.0, 0, 0]])
+
+    return DenseProblem(3, 2, fun, cl=[1.0, -np.inf], cu=[np.inf, 0.0])
+
+
+def test_stalled_start_stops_early_and_the_ladder_restarts_near_its_rung():
+    x0 = np.array([0.5, -1.2, 1.0])
+    stopped = SQPSolver(_stalling_problem(), max_iter=200).solve(x0)
+    assert stopped.status == "infeasible"
+    assert stopped.iterations == sqp.STALL_ITERATIONS
+    solver = SQPSolver(_stalling_problem(), max_iter=200)
+    solver.stall_iterations = None
+    qp_solves = []
+    original_solve = solver.qp.solve
+
+    def counting_solve(**kw):
+        qp_solves.append(1)
+        return original_solve(**kw)
+
+    solver.qp.solve = counting_solve
+    full = solver.solve(x0)
+    assert full.status == "infeasible"
+    assert full.iterations > 4 * sqp.STALL_ITERATIONS
+    # From the second iteration on, the ladder starts one rung above
+    # theta = 0 instead of at theta = 1: two QPs an iteration (and the odd
+    # second-order correction), not the four of the whole ladder.
+    assert len(qp_solves) < 3 * full.iterations
+
+
 def test_line_search_failure_is_reported_and_counted():
     # The model is undefined away from the start point: every trial fails,
     # the solver retries with a regularised B, then gives up.

@@ -12,7 +12,7 @@ import numpy as np
 
 from . import regions
 from .nlp import FINAL, NV, RECEDING, HorizonNLP, X, XC, XD, Y
-from .sqp import SQPSolver
+from .sqp import STALL_ITERATIONS, SQPSolver
 
 FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
                       # executed, and that one is checked on the exact map
@@ -212,6 +212,10 @@ class HorizonPlanner:
                 w_start = np.clip(w_start, nlp.xl, nlp.xu)
                 if not warm:
                     solver.reset_hessian()
+                # A stalled start (sqp.STALL_ITERATIONS) is cut short only
+                # once this replan has a usable plan: before that, a start
+                # that ends as a near miss may be all the replan gets.
+                solver.stall_iterations = STALL_ITERATIONS if plan.candidates else None
                 res = solver.solve(w_start)
                 plan.solves += 1
                 plan.iterations += res.iterations

@@ -61,6 +61,11 @@ OSQP outcomes are handled as follows:
   If even that fails, or the relaxed step cannot lower the merit at an
   infeasible point (after the retries below), the status is ``"infeasible"``:
   the point is (locally) a stationary point of the constraint violation.
+  After a relaxed step the next iteration starts the ladder one rung above
+  the one that worked (an inconsistent linearisation tends to stay so), and
+  a solve in which only ``theta <= STALL_THETA`` worked for
+  ``stall_iterations`` consecutive iterations stops as ``"infeasible"``
+  (:data:`STALL_ITERATIONS`; ``None`` turns the rule off).
 * dual infeasible, non-convex or any other failure: ``B`` is replaced by a
   multiple of the identity (a steepest-descent-like step, see
   :data:`REGULARISATION_BOOST`) and the QP is solved again; after
@@ -151,6 +156,10 @@ from ..errors import SurrogateHopError
 # iterations near convergence than 1e-6 without saving an SQP iteration on
 # the test problems.  Checking termination every 5 ADMM iterations (default
 # 25) pays off because warm-started QPs often finish in a few dozen.
+# Primal infeasibility is declared at eps_prim_inf = 1e-3 (default 1e-4):
+# on QPs captured from planner runs that halves the ADMM iterations spent on
+# inconsistent linearisations without declaring any QP infeasible that the
+# default solved (1e-2 did, on 11 of 400).
 # Note: osqp 1.x prints "Polishing not needed - no active set ..." even with
 # verbose off (osqp/osqp#785) when a QP has no active row; planner problems
 # have equality rows, which are always active.
@@ -165,6 +174,7 @@ OSQP_DEFAULTS = {
     "check_termination": 5,
     "warm_starting": True,
     "scaling": 10,
+    "eps_prim_inf": 1e-3,
 }
 
 # OSQP statuses whose primal-dual pair is still a usable (maybe inexact) step.
@@ -207,6 +217,13 @@ MERIT_ROUNDOFF = 1e2 * np.finfo(float).eps  # merit noise tolerated in Armijo
 # when the linearisation is inconsistent; 0 keeps the linearised violation
 # constant, for which p = 0 is always feasible.
 RELAXATION = (1.0, 0.1, 0.01, 0.0)
+# A start whose linearised constraints cannot remove even the fraction 0.1 of
+# its violation (only theta <= STALL_THETA works) in STALL_ITERATIONS
+# consecutive iterations is taken as infeasible: on the planner's problems no
+# solve that converged ever needed that twice in a row, and those that did
+# went on for many iterations without becoming feasible.
+STALL_THETA = 0.01
+STALL_ITERATIONS = 2
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
 REGULARISATION_MIN = 1e-8   # floor of that multiple, keeps P positive definite
@@ -376,6 +393,10 @@ class SQPSolver:
         The OSQP instance, set up once; exposed for inspection only.
     P_nnz, A_nnz : int
         Fixed number of stored entries of the QP matrices ``P`` and ``A``.
+    stall_iterations : int or None
+        Consecutive iterations with only ``theta <= STALL_THETA`` after
+        which a solve stops as ``"infeasible"``; ``None`` never stops it.
+        May be changed between solves.
     """
 
     def __init__(self, problem, *, max_iter=50, tol_opt=1e-6, tol_feas=1e-8,
@@ -391,6 +412,7 @@ class SQPSolver:
         self.abandon = abandon
         self.second_order_correction = True
         self.soc_accepted = 0   # second-order corrections that were taken
+        self.stall_iterations = STALL_ITERATIONS   # None: never stop a stalled solve
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
             raise SurrogateHopError(
@@ -842,6 +864,10 @@ class SQPSolver:
         mu = 0.0
         iterations = 0
         tol_step = self.tol_step
+        # An inconsistent linearisation tends to stay so for a few
+        # iterations: the ladder restarts one rung above the last that worked.
+        relax_start = 0
+        stalled = 0   # consecutive iterations that could not remove STALL_THETA of the violation
         while status is None:
             if iterations == self.max_iter:
                 status = "max_iter"
@@ -853,7 +879,7 @@ class SQPSolver:
                 status = "abandoned"
                 break
             iterations += 1
-            relax = 0
+            relax = relax_start
             recoveries = 0
             matrices = True
             if self.hessian_mode == "exact":
@@ -926,6 +952,8 @@ class SQPSolver:
                 break
 
             alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
+            relax_start = max(relax - 1, 0)
+            stalled = stalled + 1 if RELAXATION[relax] <= STALL_THETA else 0
             y = yq
             jty_new = self._jt(jd_new, yq_c)
             grad_lag_new = g_new + jty_new
@@ -937,6 +965,8 @@ class SQPSolver:
             grad_lag_new += yq[m:]
             if self._kkt_test(x, c, grad_lag_new, y):
                 status = "converged"
+            elif self.stall_iterations is not None and stalled >= self.stall_iterations:
+                status = "infeasible"
 
         # Measures at the returned pair: those of the passing KKT test, or
         # computed afresh (the pair may predate the last QP).

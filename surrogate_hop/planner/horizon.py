@@ -17,8 +17,13 @@ from .sqp import STALL_ITERATIONS, SQPSolver
 FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
                       # executed, and that one is checked on the exact map
 SQP_MAX_ITER = 80
+# Once a replan has a usable plan, the starts after it get a smaller budget:
+# (max SQP iterations, abandon rule, stall rule; see sqp.py). Before that,
+# a start that ends as a near miss may be all the replan gets.
 SQP_TOL_OPT = 1e-5    # stationarity; the cost is O(0.1-1) per replan
 SQP_ABANDON = (20, 1e-2)  # drop a start still this infeasible after this many iterations
+BUDGET_FIRST = (SQP_MAX_ITER, SQP_ABANDON, None)
+BUDGET_WITH_PLAN = (40, (12, 1e-2), STALL_ITERATIONS)
 QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing refines
 SQP_TOL_FEAS = 1e-9
 # A receding plan is free at its far end, and energy per distance falls as the
@@ -212,10 +217,8 @@ class HorizonPlanner:
                 w_start = np.clip(w_start, nlp.xl, nlp.xu)
                 if not warm:
                     solver.reset_hessian()
-                # A stalled start (sqp.STALL_ITERATIONS) is cut short only
-                # once this replan has a usable plan: before that, a start
-                # that ends as a near miss may be all the replan gets.
-                solver.stall_iterations = STALL_ITERATIONS if plan.candidates else None
+                solver.max_iter, solver.abandon, solver.stall_iterations = (
+                    BUDGET_WITH_PLAN if plan.candidates else BUDGET_FIRST)
                 res = solver.solve(w_start)
                 plan.solves += 1
                 plan.iterations += res.iterations

@@ -23,7 +23,10 @@ from .nlp import NV, PB, PT, THETA, V, X, XC, XD, Y
 
 # Loose kinematic envelopes used only to prune sequences (not constraints).
 FOOT_SPACING = (0.6, 2.8)     # distance between consecutive footholds
-LAST_FOOT_TO_APEX = (0.4, 2.0)  # final apex ahead of the last foothold
+# Final apex ahead of the last foothold. The hop's descent and rise are each
+# at most xd v + sin(theta) <= 1.53 m in the plans of 48 runs (1,077 usable
+# solutions, relaxed bands included); 2.0 kept sequences no plan can finish.
+LAST_FOOT_TO_APEX = (0.4, 1.6)
 MAX_SEQUENCES = 12            # starts per N at most (the nearest-first ones)
 DEFAULT_CONTROLS = (np.radians(15.0), 1.0, 1.0)  # theta, Pb, Pt of a cold start
 CLEARANCE_REACH = 1.5        # blocks this far before a foothold's block can be under the foot

@@ -156,6 +156,9 @@ from ..errors import SurrogateHopError
 # iterations near convergence than 1e-6 without saving an SQP iteration on
 # the test problems.  Checking termination every 5 ADMM iterations (default
 # 25) pays off because warm-started QPs often finish in a few dozen.
+# 25 Ruiz scaling passes (default 10): on QPs captured from planner runs,
+# 20 % fewer ADMM iterations and p99 errors 3e-3 instead of 5e-2 (the
+# planner's Hessians span 5-6 decades; 50 or 100 passes gain nothing more).
 # Primal infeasibility is declared at eps_prim_inf = 1e-3 (default 1e-4):
 # on QPs captured from planner runs that halves the ADMM iterations spent on
 # inconsistent linearisations without declaring any QP infeasible that the
@@ -173,7 +176,7 @@ OSQP_DEFAULTS = {
     "adaptive_rho": True,
     "check_termination": 5,
     "warm_starting": True,
-    "scaling": 10,
+    "scaling": 25,
     "eps_prim_inf": 1e-3,
 }
 

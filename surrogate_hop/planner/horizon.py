@@ -16,7 +16,7 @@ from .sqp import STALL_ITERATIONS, SQPSolver
 
 FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
                       # executed, and that one is checked on the exact map
-SQP_MAX_ITER = 80
+SQP_MAX_ITER = 50
 # Once a replan has a usable plan, the starts after it get a smaller budget:
 # (max SQP iterations, abandon rule, stall rule; see sqp.py). Before that,
 # a start that ends as a near miss may be all the replan gets.

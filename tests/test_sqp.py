@@ -388,11 +388,11 @@ def _stalling_problem():
 
 def test_stalled_start_stops_early_and_the_ladder_restarts_near_its_rung():
     x0 = np.array([0.5, -1.2, 1.0])
-    stopped = SQPSolver(_stalling_problem(), max_iter=200).solve(x0)
+    stopped = SQPSolver(_stalling_problem(), max_iter=200,
+                        stall_iterations=sqp.STALL_ITERATIONS).solve(x0)
     assert stopped.status == "infeasible"
     assert stopped.iterations == sqp.STALL_ITERATIONS
-    solver = SQPSolver(_stalling_problem(), max_iter=200)
-    solver.stall_iterations = None
+    solver = SQPSolver(_stalling_problem(), max_iter=200)   # never stops early
     qp_solves = []
     original_solve = solver.qp.solve
 

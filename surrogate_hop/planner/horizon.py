@@ -17,11 +17,12 @@ from .sqp import STALL_ITERATIONS, SQPSolver
 FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
                       # executed, and that one is checked on the exact map
 SQP_MAX_ITER = 50
-# Once a replan has a usable plan, the starts after it get a smaller budget:
-# (max SQP iterations, abandon rule, stall rule; see sqp.py). Before that,
-# a start that ends as a near miss may be all the replan gets.
 SQP_TOL_OPT = 1e-5    # stationarity; the cost is O(0.1-1) per replan
 SQP_ABANDON = (20, 1e-2)  # drop a start still this infeasible after this many iterations
+# Budget of one start: (max SQP iterations, abandon rule, stall rule; see
+# sqp.py). Once a replan has a usable plan, the starts after it get the
+# smaller one; before that, a start that ends as a near miss may be all the
+# replan gets, and no stalled start is cut short.
 BUDGET_FIRST = (SQP_MAX_ITER, SQP_ABANDON, None)
 BUDGET_WITH_PLAN = (40, (12, 1e-2), STALL_ITERATIONS)
 QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing refines
@@ -102,9 +103,10 @@ class HorizonPlanner:
         key = (N, terminal)
         if key not in self._solvers:
             nlp = HorizonNLP(N, self.model, self.limits, terminal)
-            self._solvers[key] = (nlp, SQPSolver(nlp, max_iter=SQP_MAX_ITER, tol_opt=SQP_TOL_OPT,
+            max_iter, abandon, stall = BUDGET_FIRST   # reset before every solve
+            self._solvers[key] = (nlp, SQPSolver(nlp, max_iter=max_iter, tol_opt=SQP_TOL_OPT,
                                                  tol_feas=SQP_TOL_FEAS, hessian=SQP_HESSIAN,
-                                                 abandon=SQP_ABANDON,
+                                                 abandon=abandon, stall_iterations=stall,
                                                  osqp_settings=QP_SETTINGS))
         return self._solvers[key]
 

@@ -63,9 +63,9 @@ OSQP outcomes are handled as follows:
   the point is (locally) a stationary point of the constraint violation.
   After a relaxed step the next iteration starts the ladder one rung above
   the one that worked (an inconsistent linearisation tends to stay so), and
-  a solve in which only ``theta <= STALL_THETA`` worked for
-  ``stall_iterations`` consecutive iterations stops as ``"infeasible"``
-  (:data:`STALL_ITERATIONS`; ``None`` turns the rule off).
+  with ``stall_iterations`` set (the planner uses :data:`STALL_ITERATIONS`),
+  a solve in which only ``theta <= STALL_THETA`` worked for that many
+  consecutive iterations stops as ``"infeasible"``.
 * dual infeasible, non-convex or any other failure: ``B`` is replaced by a
   multiple of the identity (a steepest-descent-like step, see
   :data:`REGULARISATION_BOOST`) and the QP is solved again; after
@@ -382,6 +382,10 @@ class SQPSolver:
     abandon : (int, float), optional
         ``(k, v)``: give up (status ``"abandoned"``) once ``k`` iterations
         are done and the scaled constraint violation still exceeds ``v``.
+    stall_iterations : int, optional
+        Stop as ``"infeasible"`` after this many consecutive iterations in
+        which only ``theta <= STALL_THETA`` worked (a multi-start's cut;
+        default: never).
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
         iteration ``problem.hessian(x, y_c)`` returns the dense Hessian of
@@ -396,16 +400,14 @@ class SQPSolver:
         The OSQP instance, set up once; exposed for inspection only.
     P_nnz, A_nnz : int
         Fixed number of stored entries of the QP matrices ``P`` and ``A``.
-    stall_iterations : int or None
-        Consecutive iterations with only ``theta <= STALL_THETA`` after
-        which a solve stops as ``"infeasible"``; ``None`` never stops it.
-        May be changed between solves.
+    max_iter, abandon, stall_iterations
+        The constructor's budget; may be changed between solves.
     """
 
     def __init__(self, problem, *, max_iter=50, tol_opt=1e-6, tol_feas=1e-8,
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
-                 hessian="bfgs", abandon=None):
+                 hessian="bfgs", abandon=None, stall_iterations=None):
         n, m = int(problem.n), int(problem.m)
         if hessian not in ("bfgs", "exact"):
             raise SurrogateHopError(f"hessian must be 'bfgs' or 'exact', got {hessian!r}")
@@ -415,7 +417,7 @@ class SQPSolver:
         self.abandon = abandon
         self.second_order_correction = True
         self.soc_accepted = 0   # second-order corrections that were taken
-        self.stall_iterations = STALL_ITERATIONS   # None: never stop a stalled solve
+        self.stall_iterations = stall_iterations
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
             raise SurrogateHopError(

@@ -7,7 +7,7 @@ import pytest
 from surrogate_hop.planner import regions
 from surrogate_hop.planner.check import foothold_is_safe
 from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
-                                           RELAXED_BAND_SCALE,
+                                           FINAL_EARLY, RELAXED_BAND_SCALE,
                                            TERMINAL_REACH, TERMINAL_SPEED_BAND,
                                            HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
@@ -178,6 +178,30 @@ def test_receding_target_stops_short_of_an_unseen_far_side(model):
     _, target, Ns = hp.problems(np.array([0.0, 1.1, 1.2]), Terrain.flat().crop(0.0, 4.0),
                                 22.0, goal)
     assert target["x"] == 4.0 and Ns == LIM.steps_for(4.0)
+
+
+def test_final_plan_starts_before_the_preview_reaches_the_end():
+    """From FINAL_EARLY before the preview reaches D, the plan ends past D at
+    the goal speed and height, with every foothold inside the preview."""
+    hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
+    goal = (1.1, 1.2, 1.2)
+    terr = Terrain.flat()
+    x_switch = terr.length - FINAL_EARLY - 4.0
+    for x0, expected in ((x_switch - 0.05, RECEDING), (x_switch + 0.05, FINAL)):
+        terminal, _, _ = hp.problems(np.array([x0, 1.1, 1.2]), terr.crop(x0, x0 + 4.0),
+                                     terr.length, goal)
+        assert terminal == expected
+    z0 = np.array([x_switch + 0.05, 1.1, 1.2])
+    assert z0[0] + 4.0 < terr.length           # the end itself is not in view
+    plan = hp.plan(z0, terr.crop(z0[0], z0[0] + 4.0), terr.length, goal)
+    assert plan.candidates and not plan.fallback
+    best = plan.best
+    _, feet, apexes = hp.unpack(best, z0)
+    assert best.terminal == FINAL
+    assert apexes[-1, 0] >= terr.length and np.all(apexes[1:-1, 0] < terr.length)
+    assert apexes[-1, 1] == pytest.approx(1.1, abs=1e-6)
+    assert apexes[-1, 2] == pytest.approx(1.2, abs=1e-6)
+    assert np.all(feet <= z0[0] + 4.0)
 
 
 def test_plan_keeps_apexes_in_the_band_and_ends_near_the_goal_speed():

@@ -45,6 +45,12 @@ TERMINAL_SPEED_BAND = 0.1
 RELAXED_BAND_SCALE = 2.0   # the bands' widening when no plan fits them
 FALLBACK_CANDIDATES = 3  # near-miss plans whose first step may be tried when none is feasible
 ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2)
+# The last foothold of a final plan lies between D - 1.53 (a plan's last
+# apex is at most that far past its foothold, regions.LAST_FOOT_TO_APEX) and
+# D - 0.1 (the edge margin): with the preview ending 1 m short of D, half a
+# metre of that stretch is in view. (2 m leaves none: most final plans then
+# fail, 84 of 150 runs arrived.)
+FINAL_EARLY = 1.0
 TERMINAL_REACH = 1.0   # a receding plan may end this far past the last safe foothold it sees
 SQP_HESSIAN = "exact"  # Newton-SQP on the model's second derivatives (see nlp.py)
 
@@ -119,9 +125,15 @@ class HorizonPlanner:
         step can land beyond that, and stretching the plan to x_0 + d over
         the unseen part forces low, fast apexes from which the next stone
         may be out of reach.
+
+        The final plan (x_N past D at the goal speed and height) starts once
+        the preview ends within FINAL_EARLY of D, not only once it reaches
+        D: a step earlier, the hopper has one more step to shed speed and
+        height, and waiting strands it too near the end, where no foothold
+        is left for a final hop.
         """
         x0 = z0[0]
-        if x0 + self.horizon < length:
+        if x0 + self.horizon < length - FINAL_EARLY:
             x_end = x0 + self.horizon
             safe = view.safe_intervals()
             if safe.shape[0]:

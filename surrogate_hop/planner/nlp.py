@@ -42,7 +42,10 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
                 the last apex's speed near the goal speed
                 (TERMINAL_SPEED_BAND in horizon.py),
                 or, where the preview reaches the end, x_N >= D,
-                xd_N = xd_goal, y_N = y_goal.
+                xd_N = xd_goal, y_N = y_goal (from 1 m before the preview
+                reaches D, FINAL_EARLY in horizon.py: MODEL.md waits for the
+                preview to reach D, by when the hopper is often too near
+                the end to shed its speed and height in the steps left).
 
 Cost: sum_i E_i / (x_N - x_0) + sum_i C(x_ci) (energy per distance plus the
 smooth terrain cost; h and C are the terrain's smoothed height and cost as

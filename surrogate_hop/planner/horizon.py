@@ -35,7 +35,9 @@ SQP_TOL_FEAS = 1e-9
 # one preview) is out of reach. Every planned apex is therefore kept in a band
 # around the start state: speed within APEX_SPEED_BAND of the goal speed and
 # height above the ground under it at least the start's less APEX_HEIGHT_BAND.
-APEX_SPEED_BAND = 0.25
+# (On the 150 benchmark terrains: 0.25 128 arrived, 0.2 134, 0.175 132 and
+# 0.15 131; the MCOT rises as the band narrows, +0.4 % at 0.2, +2.6 % at 0.15.)
+APEX_SPEED_BAND = 0.2
 APEX_HEIGHT_BAND = 0.1
 # The last apex of a receding plan ends nearer the goal speed still: without
 # it, plans ride the top of the band (energy per distance falls with speed)

@@ -46,6 +46,9 @@ def _cmd_run(args):
             bar.refresh()
 
     if args.baseline:
+        if bar is not None:
+            bar.write("baseline: first the receding-horizon runs it refines, at horizons "
+                      + ", ".join(f"{h:g}" for h in planner.baseline.START_HORIZONS))
         result = planner.run_baseline(terr, planner=args.planner, surrogate=args.surrogate,
                                       leg_length=args.leg_length, progress=progress)
     else:
@@ -70,6 +73,10 @@ def _cmd_run(args):
     print(f"result       {'success' if result.success else 'FAILED: ' + rec['status']}, "
           f"{len(rec['steps'])} steps, distance {rec['distance']:.3f}")
     print(f"energy       {rec['energy']:.4f}   MCOT {rec['mcot']:.4f}")
+    if args.baseline and rec["steps"]:
+        c = rec["counters"]
+        print(f"full plan    {ms(rec['steps'][0]['plan_time_s'])}, refined from the horizon "
+              f"{c['start_horizon']:g} run (cost {c['plan_cost']:.4f}); then a re-solve per step")
     print(f"replan time  median {ms(t['median'])}, p99 {ms(t['p99'])}, max {ms(t['max'])}")
     print(f"real time    leg {rt['leg_length_m']:g} m: apex-to-touchdown budget median "
           f"{ms(rt['budget_s']['median'])}; replans over budget: {rt['missed']}")

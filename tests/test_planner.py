@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from surrogate_hop.planner import regions
-from surrogate_hop.planner.check import foothold_is_safe
+from surrogate_hop.planner.check import EXECUTABLE, FINAL_TOLERANCE, foothold_is_safe
 from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
                                            FINAL_EARLY, RELAXED_BAND_SCALE,
                                            TERMINAL_REACH, TERMINAL_SPEED_BAND,
@@ -156,12 +156,61 @@ def test_full_horizon_baseline_on_flat_ground(model):
     from surrogate_hop.planner import run_baseline
     terr = Terrain.flat()
     rh = run(terr, planner=model, horizon=4.0)
-    base = run_baseline(terr, planner=model, receding_result=rh)
+    base = run_baseline(terr, planner=model, receding_results=[rh])
     assert base.success, base.status
     assert base.baseline and len(base.steps) == len(rh.steps)
     assert base.mcot <= rh.mcot * (1 + 1e-3)
     assert all(s["check"] in ("ok", "repaired") for s in base.steps)
     assert all(foothold_is_safe(terr, s["foothold"][0]) for s in base.steps)
+
+
+def assert_arrived_safely(res, terr):
+    """Every executed step checked on the exact map, every foothold safe on
+    the real blocks, the end reached at the start's speed and height."""
+    assert res.success, res.status
+    for s in res.steps:
+        assert s["check"] in EXECUTABLE
+        assert foothold_is_safe(terr, s["foothold"][0])
+    last = res.steps[-1]["next_apex"]
+    assert last[0] >= terr.length
+    assert abs(last[1] - res.start["xd"]) <= FINAL_TOLERANCE
+    assert abs(last[2] - terr.blocks[0, 2] - res.start["y"]) <= FINAL_TOLERANCE
+
+
+@pytest.mark.parametrize("kind", ["stones", "stairs", "mixed"])
+def test_surrogate_planner_arrives_on_several_seeds(kind):
+    for seed in (1, 2):
+        terr = Terrain.generate(kind, seed=seed)
+        assert_arrived_safely(run(terr, planner="surrogate"), terr)
+
+
+def test_baseline_reaches_the_end_of_stepping_stones():
+    """Executed open loop, the baseline's surrogate plan drifted into a
+    ditch on this terrain; re-solved from each apex reached, it arrives, and
+    its plan of the whole terrain is no dearer than the receding run it
+    started from (a local refinement of it)."""
+    from surrogate_hop.planner import run_baseline
+    terr = Terrain.generate("stones", seed=0)
+    rh = run(terr, planner="surrogate")
+    base = run_baseline(terr, planner="surrogate", receding_results=[rh])
+    assert_arrived_safely(base, terr)
+    assert len(base.steps) == len(rh.steps)
+    assert base.counters["solves"] == len(base.steps)   # one full solve, then re-solves
+    assert base.mcot <= rh.mcot * (1 + 1e-3)
+
+
+def test_baseline_keeps_the_cheapest_refinement():
+    """Refined from two receding runs, the baseline keeps the plan of lower
+    cost: no dearer than the better of the two refinements made alone."""
+    from surrogate_hop.planner import run_baseline
+    terr = Terrain.flat()
+    runs = [run(terr, planner="surrogate", horizon=h) for h in (4.0, 6.0)]
+    alone = [run_baseline(terr, planner="surrogate", receding_results=[r]) for r in runs]
+    both = run_baseline(terr, planner="surrogate", receding_results=runs[::-1])
+    costs = [a.counters["plan_cost"] for a in alone]
+    assert both.counters["plan_cost"] == pytest.approx(min(costs), rel=1e-9)
+    assert both.counters["start_horizon"] == alone[int(np.argmin(costs))].counters["start_horizon"]
+    assert both.success
 
 
 def test_receding_target_stops_short_of_an_unseen_far_side(model):

@@ -4,11 +4,26 @@ The same formulation as a receding-horizon replan (``nlp.py``), with the
 final condition at the end of the terrain and N about 15, solved once from
 the apex at the start. A multi-start over every safe-region sequence of the
 whole terrain is out of reach (their number grows exponentially with N), so
-the baseline refines one start: the run of the receding-horizon planner on
-the same terrain, whose footholds fix the sequence of safe intervals. The
-plan is then executed step by step on the exact map, each step checked and,
+the baseline refines a few starts: runs of the receding-horizon planner on
+the same terrain with the previews of the paper's comparison, 4, 6 and 8
+(START_HORIZONS), each of whose footholds fix a sequence of safe intervals
+and N. Their refinements are local optima of the whole-terrain problem, and
+the cheapest is kept: a refinement of the horizon-4 run alone is often dearer
+than the horizon-8 run itself, which chose other stones. The plan is then
+executed step by step on the exact map, each step checked and,
 where it misses the plan, repaired by Newton corrections of its controls
 toward the planned apex (``check.py``), as in the receding loop.
+
+A plan made on the surrogate drifts from the exact map it is executed on
+(about 1e-4 per step), and executed open loop the drift adds up: on stones
+a late step lands in a ditch, on stairs the run misses the final speed and
+height. So after each step the rest of the plan is solved again from the
+apex actually reached, over the whole remaining terrain: the same NLP with
+the same safe intervals and one step fewer, warm-started from the rest of
+the plan (a shrinking horizon). It stays a full-horizon plan; the re-solves
+only keep it on the real trajectory, and their MCOT is within rounding of
+the first solve's. A re-solve that does not reach a feasible plan leaves
+the previous plan's remaining steps in place.
 """
 import time
 
@@ -24,6 +39,8 @@ from .receding import RunResult, make_model, run, step_record
 from .sqp import SQPSolver
 
 BASELINE_MAX_ITER = 200
+START_HORIZONS = (4.0, 6.0, 8.0)   # previews of the receding runs the baseline refines
+BASELINE_RESOLVE_MAX_ITER = 50   # a re-solve starts from the rest of a plan: near its solution
 
 
 def initial_guess(steps, view):
@@ -43,73 +60,102 @@ def initial_guess(steps, view):
 
 
 def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limits=None,
-                 leg_length=1.0, beta=exact.BETA, receding_result=None, progress=None):
+                 leg_length=1.0, beta=exact.BETA, receding_results=None, progress=None):
     """Plan the whole terrain at once, then execute the plan with exact checks.
 
     Parameters
     ----------
-    receding_result : RunResult, optional
-        A successful receding-horizon run on ``terr`` to start from; run
-        with the same planner (horizon 4) when not given.
+    receding_results : list of RunResult, optional
+        Receding-horizon runs on ``terr`` to start from (those that did not
+        arrive are skipped); by default runs with the same planner at each
+        of START_HORIZONS.
 
     Returns
     -------
     RunResult
-        ``baseline`` True; the first step carries the time of the one solve.
+        ``baseline`` True; the first step carries the time of the full
+        solves, each later one the time of its re-solve. ``counters`` adds
+        ``start_horizon`` (the preview of the run whose refinement was kept)
+        and ``plan_cost`` (that plan's NLP cost).
     """
     limits = limits or Limits()
     model = planner if hasattr(planner, "evaluate_into") else make_model(planner, surrogate, beta)
     name = getattr(model, "name", planner)
-    rh = receding_result or run(terr, planner=model, horizon=4.0, start=start, limits=limits,
-                                leg_length=leg_length, beta=beta)
-    if not rh.success:
+    if receding_results is None:
+        receding_results = [run(terr, planner=model, horizon=h, start=start, limits=limits,
+                                leg_length=leg_length, beta=beta) for h in START_HORIZONS]
+    arrived = [r for r in receding_results if r.success]
+    if not arrived:
         raise SurrogateHopError(
-            f"the full-horizon baseline starts from a receding-horizon run, and that run "
-            f"did not arrive ({rh.status}); try another seed or terrain")
-    start = dict(rh.start)
+            "the full-horizon baseline starts from receding-horizon runs, and none arrived ("
+            + ", ".join(f"horizon {r.horizon:g}: {r.status}" for r in receding_results)
+            + "); try another seed or terrain")
+    start = dict(arrived[0].start)
     ground = float(terr.blocks[0, 2])
     goal = (start["xd"], start["y"] + ground, start["y"])
     z0 = np.array([start["x"], start["xd"], start["y"] + ground])
-    N = len(rh.steps)
-    w0 = initial_guess(rh.steps, terr)
-    seq = regions.sequence_of(terr, w0.reshape(N, NV)[:, XC], tol=chk.FOOTHOLD_TOLERANCE)
-    if seq is None:
-        raise SurrogateHopError("the receding-horizon footholds are not all in safe intervals; "
-                                "cannot fix the baseline's sequence")
-
-    t0 = time.perf_counter()
-    nlp = HorizonNLP(N, model, limits, FINAL)
     target = dict(HorizonPlanner._band(goal), x=terr.length + ARRIVAL_MARGIN,
                   xd=goal[0], y=goal[1])
-    nlp.set_problem(z0, terr, target, regions.foothold_boxes(terr, seq),
-                    regions.clearances(terr, seq))
-    solver = SQPSolver(nlp, max_iter=BASELINE_MAX_ITER, tol_opt=1e-5, tol_feas=1e-9,
-                       hessian="exact", osqp_settings=QP_SETTINGS)
-    res = solver.solve(np.clip(w0, nlp.xl, nlp.xu))
+    counters = {"solves": 0, "sqp_iterations": 0, "repairs": 0, "fallbacks": 0,
+                "infeasible_plans": 0,
+                "exact_evaluations_planning": 0, "exact_evaluations_check": 0}
+    e0 = model.exact_evaluations
+
+    def solve(z, W_start, boxes, clear, max_iter):
+        """Solve the last len(W_start) steps of a plan from the apex z;
+        (plan rows, SQP result, whether the result is a usable plan)."""
+        n = W_start.shape[0]
+        nlp = HorizonNLP(n, model, limits, FINAL)
+        nlp.set_problem(z, terr, target, boxes[-n:], clear[-n:])
+        solver = SQPSolver(nlp, max_iter=max_iter, tol_opt=1e-5, tol_feas=1e-9,
+                           hessian="exact", osqp_settings=QP_SETTINGS)
+        res = solver.solve(np.clip(W_start.reshape(-1), nlp.xl, nlp.xu))
+        counters["solves"] += 1
+        counters["sqp_iterations"] += res.iterations
+        usable = res.max_violation <= FEASIBLE_TOL and np.isfinite(res.f)
+        # a solve that ended infeasible is no plan: keep its start
+        return (res.x.reshape(n, NV) if usable else W_start), res, usable
+
+    t0 = time.perf_counter()
+    best = None   # (cost, horizon, plan rows, boxes, clearances)
+    for rh in arrived:
+        N = len(rh.steps)
+        w0 = initial_guess(rh.steps, terr)
+        seq = regions.sequence_of(terr, w0.reshape(N, NV)[:, XC], tol=chk.FOOTHOLD_TOLERANCE)
+        if seq is None:   # a repaired foothold just outside its interval
+            continue
+        boxes, clear = regions.foothold_boxes(terr, seq), regions.clearances(terr, seq)
+        W, res, usable = solve(z0, w0.reshape(N, NV), boxes, clear, BASELINE_MAX_ITER)
+        if usable and (best is None or res.f < best[0]):
+            best = (float(res.f), rh.horizon, W, boxes, clear)
+    if best is None:
+        raise SurrogateHopError(
+            f"no full-horizon plan: the whole-terrain NLP found no feasible plan from the "
+            f"{len(arrived)} receding run(s) that arrived")
+    counters["plan_cost"], counters["start_horizon"], W, boxes, clear = best
     solve_time = time.perf_counter() - t0
-    counters = {"solves": 1, "sqp_iterations": res.iterations, "repairs": 0, "fallbacks": 0,
-                "infeasible_plans": int(res.max_violation > 1e-4),
-                "exact_evaluations_planning": 0, "exact_evaluations_check": 0,
-                "sqp_status": res.status}
-    # a solve that ended infeasible is no plan: keep its start, the receding run
-    plan = res.x if res.max_violation <= FEASIBLE_TOL else w0
-    counters["plan"] = "solved" if plan is res.x else "receding_start"
-    W = plan.reshape(N, NV)
+    N = W.shape[0]
     steps, status, z = [], "ok", z0.copy()
     for i in range(N):
-        u = W[i, THETA:PT + 1]
-        planned = W[i, X:Y + 1]
+        if i:
+            t0 = time.perf_counter()
+            W, _, usable = solve(z, W[1:], boxes, clear, BASELINE_RESOLVE_MAX_ITER)
+            counters["infeasible_plans"] += not usable
+            solve_time = time.perf_counter() - t0
+        u = W[0, THETA:PT + 1]
+        planned = W[0, X:Y + 1]
         step, check, evals = chk.check_step(z, u, planned, terr, limits, beta,
-                                            final=(i == N - 1), foothold=W[i, XC])
+                                            final=(i == N - 1), foothold=W[0, XC])
         counters["exact_evaluations_check"] += evals
         if check not in chk.EXECUTABLE:
             status = check
             break
         counters["repairs"] += check != "ok"
-        steps.append(step_record(z, step, solve_time if i == 0 else None, check, N - i))
+        steps.append(step_record(z, step, solve_time, check, N - i))
         z = step.next_apex.copy()
         if progress is not None:
             progress(z[0], terr.length)
+    counters["exact_evaluations_planning"] = model.exact_evaluations - e0
     arrived = status == "ok" and z[0] >= terr.length
     if status == "ok" and not arrived:
         status = "not_arrived"

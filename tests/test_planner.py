@@ -11,7 +11,7 @@ from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
                                            TERMINAL_REACH, TERMINAL_SPEED_BAND,
                                            HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
-from surrogate_hop.planner.nlp import FINAL, RECEDING, XC, HorizonNLP, Limits
+from surrogate_hop.planner.nlp import FINAL, NR, R_CLR, RECEDING, XC, HorizonNLP, Limits
 from surrogate_hop.planner.receding import make_model, run
 from surrogate_hop.planner.sqp import SQPSolver
 from surrogate_hop.terrain import EDGE_MARGIN, Terrain
@@ -100,6 +100,37 @@ def test_terrain_curvature_is_taken_inside_the_foothold_bounds(model):
     g_out = nlp.evaluate(outside)[1][k]
     assert H[k, k] == pytest.approx((g0 - g_in) / e, abs=1e-6)
     assert (g_out - g_in) / (2 * e) > 1e3          # what a straddling difference sees
+
+
+def test_clearance_binds_only_steps_that_fall_past_the_edge(model):
+    """Below a stair down the foot must clear the higher top only on a step
+    whose fall starts before the edge; a step from a foothold already on the
+    lower block never passes over it (the exact map walks the foot forward
+    from x + sin(theta) only)."""
+    terr = Terrain([[0.0, 3.0, 0.3], [3.0, 9.0, 0.0]])
+    view = terr.crop(1.5, 5.5)
+    rows = R_CLR + NR * np.arange(3)
+    for z0, seq, binding in (((1.5, 1.1, 1.5), (0, 1, 1), [False, True, False]),
+                             ((1.5, 1.1, 1.5), (1, 1, 1), [True, False, False]),
+                             ((3.2, 1.1, 1.2), (1, 1, 1), [False, False, False])):
+        nlp = HorizonNLP(3, model, LIM, RECEDING)
+        target = {"x": z0[0] + 4.0, "xd_band": (0.9, 1.3), "y_rel_min": 1.1}
+        nlp.set_problem(np.array(z0), view, target, regions.foothold_boxes(view, seq),
+                        regions.clearances(view, seq))
+        assert list(np.isfinite(nlp.cl[rows])) == binding, (z0, seq)
+
+
+def test_final_plan_below_a_stair_down_is_feasible():
+    """stairs seed 7, 3.9 m before the end and just above a 0.14 m stair
+    down: final plans over the lower block exist (a clearance on every step
+    over it, against the edge behind, left none and the run fell in)."""
+    terr = Terrain.generate("stairs", seed=7)
+    z0 = np.array([18.0949, 1.1483, 1.2418])
+    hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
+    plan = hp.plan(z0, terr.crop(z0[0], z0[0] + 4.0), terr.length, (1.1, 1.2, 1.2))
+    assert not plan.fallback and not plan.relaxed
+    assert plan.best.terminal == FINAL
+    assert len({c.N for c in plan.candidates}) >= 2
 
 
 def test_newton_sqp_solves_a_cold_start(model):

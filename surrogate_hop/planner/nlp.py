@@ -24,9 +24,11 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
 - clearance     where a higher block precedes the foothold's block (a stair
                 down, or a ditch after a higher stone), the falling foot must
                 pass above it: its height where the landing block begins,
-                y_i - cos theta_i - ((x_L - x_i - sin theta_i) / xd_i)^2 / 2,
+                y_i - cos theta_i - (max(x_L - x_i - sin theta_i, 0) / xd_i)^2 / 2,
                 exceeds that block's top by CLEARANCE (the paper's edge
-                margins alone let the foot strike a stair edge);
+                margins alone let the foot strike a stair edge). Only for a
+                step whose fall can begin before x_L: not when the previous
+                foothold (the apex, for the first step) is already past it;
 - validity      the model's margins G(S_i) >= 0 (takeoff forward, vertical
                 and leg speed: where the exact map succeeds);
 - domain        bounds on xd_i and v_i: the model's sampled box;
@@ -232,7 +234,18 @@ class HorizonNLP:
             self.clear_x[:], self.clear_h[:] = 0.0, -np.inf
         else:
             self.clear_x[:], self.clear_h[:] = clearance[:, 0], clearance[:, 1]
+        # The foot falls from x_i + sin(theta_i) forward (as in the exact
+        # map's touchdown search), so only a step whose fall can begin
+        # before the landing block's left end can strike the higher top: not
+        # one whose previous foothold (or, for the first step, whose apex)
+        # already lies on or past that end.
         active = np.isfinite(self.clear_h)
+        behind = np.empty(self.N)
+        behind[0] = self.z0[0]
+        if self.N > 1:
+            behind[1:] = (-np.inf if foothold_bounds is None
+                          else np.asarray(foothold_bounds)[:-1, 1])
+        active &= behind < self.clear_x
         rows = NR * np.arange(self.N) + R_CLR
         self.cl[rows] = np.where(active, 0.0, -np.inf)
         self.cu[rows] = np.inf
@@ -295,8 +308,10 @@ class HorizonNLP:
         cs[:, R_LEN] = W[:, X] - x_prev
         cs[:, R_TD] = y_prev - h - ct - 0.5 * v * v
         act = self._clear_active
-        a = self.clear_x - x_prev - st
-        ratio = a / xd_prev      # time for the foot to reach the landing block
+        # time for the foot to reach the landing block; 0 when the foot
+        # starts past its edge, which it then crossed on the way up
+        a = np.maximum(self.clear_x - x_prev - st, 0.0)
+        ratio = a / xd_prev
         cs[:, R_CLR] = np.where(act, y_prev - ct - 0.5 * ratio * ratio
                                 - np.where(act, self.clear_h, 0.0) - CLEARANCE, 0.0)
         ha = self.h_apex
@@ -387,7 +402,8 @@ class HorizonNLP:
         # clearance row: y - cos(theta) - a^2 / (2 xd^2), a = x_L - x - sin(theta)
         xd0 = self.S[:, 0]
         a = self.clear_x - self._previous_apexes(W)[:, 0] - st
-        wc = yr[:, R_CLR] * self._clear_active
+        wc = yr[:, R_CLR] * self._clear_active * (a > 0.0)   # no a^2 term once clipped
+        a = np.maximum(a, 0.0)
         q = np.zeros((N, 3, 3))   # Hessian of a^2 / (2 xd^2) in (x, xd, theta)
         q[:, 0, 0] = 1.0 / xd0 ** 2
         q[:, 0, 1] = q[:, 1, 0] = 2.0 * a / xd0 ** 3

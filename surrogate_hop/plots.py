@@ -42,20 +42,29 @@ def run_figure(result, path):
     ax.set_ylim(floor, top + 0.3)
     ax.set_xlim(min(0.0, blocks[0, 0]) - 0.3, rec["terrain"]["length"] + 1.0)
     k = np.arange(1, len(steps) + 1)
-    apex = np.array([s["apex"] for s in steps]) if steps else np.empty((0, 3))
+    # apex k comes before step k; the last point is the apex the run ends on
+    apex = (np.array([s["apex"] for s in steps] + [steps[-1]["next_apex"]]) if steps
+            else np.empty((0, 3)))
+    ka = np.arange(1, apex.shape[0] + 1)
     ctrl = np.array([s["control"] for s in steps]) if steps else np.empty((0, 3))
+    start = rec["start"]
+    ground0 = float(blocks[0, 2])
     panels = [
-        ("apex speed", [(apex[:, 1] if steps else [], "k", None)]),
-        ("apex energy", [(0.5 * apex[:, 1] ** 2 + apex[:, 2] if steps else [], "k", None)]),
-        ("leg angle [deg]", [(np.degrees(ctrl[:, 0]) if steps else [], "k", None)]),
-        ("force", [(ctrl[:, 1] if steps else [], "tab:blue", "braking Pb"),
-                   (ctrl[:, 2] if steps else [], "tab:orange", "thrust Pt")]),
+        ("apex speed", ka, [(apex[:, 1], "k", None)], start["xd"]),
+        ("apex energy", ka, [(0.5 * apex[:, 1] ** 2 + apex[:, 2], "k", None)],
+         0.5 * start["xd"] ** 2 + start["y"] + ground0),
+        ("leg angle [deg]", k, [(np.degrees(ctrl[:, 0]), "k", None)], None),
+        ("force", k, [(ctrl[:, 1], "tab:blue", "braking Pb"),
+                      (ctrl[:, 2], "tab:orange", "thrust Pt")], None),
     ]
-    for row, (label, series) in enumerate(panels, start=1):
+    for row, (label, x, series, goal) in enumerate(panels, start=1):
         a = fig.add_subplot(gs[row])
+        if goal is not None:   # the start value, which the run must end on
+            a.axhline(goal, color="0.6", ls=":", lw=1)
         for values, color, name in series:
-            a.plot(k, values, "o-", color=color, ms=3, label=name)
+            a.plot(x, values, "o-", color=color, ms=3, label=name)
         a.set_ylabel(label)
+        a.set_xlim(0.5, len(steps) + 1.5)
         if any(name for _, _, name in series):
             a.legend(loc="upper right", fontsize=8)
     a.set_xlabel("step")

@@ -152,7 +152,7 @@ def scipy_replans(k=SCIPY_REPLANS, progress=print):
         from .planner import regions
         _, target, _ = ref_planner.problems(z, view, terr.length, goal)
         nlp.set_problem(z, view, target, regions.foothold_boxes(view, best.sequence),
-                        regions.clearances(view, best.sequence))
+                        regions.clearances(view, best.sequence, z[0]))
         seqs = dict(regions.sequences(z, view, best.N, target["x"], Limits(),
                                       (nlp.model.domain_low[1], nlp.model.domain_high[1])))
         w0 = np.clip(regions.cold_start(z, view, best.N, target["x"], seqs[best.sequence],

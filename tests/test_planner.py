@@ -37,7 +37,7 @@ def nlp_at(model, terminal, N=3, terr=None, z0=(0.0, 1.1, 1.2)):
     nlp = HorizonNLP(N, model, LIM, terminal=terminal)
     target = {"x": 4.0, "xd": 1.1, "y": 1.2, "xd_band": (0.8, 1.4), "y_rel_min": 1.0}
     nlp.set_problem(z0, view, target, regions.foothold_boxes(view, seq),
-                    regions.clearances(view, seq))
+                    regions.clearances(view, seq, z0[0]))
     w = regions.cold_start(z0, view, N, 4.0, r, v_range) + 0.01
     return nlp, w
 
@@ -116,8 +116,22 @@ def test_clearance_binds_only_steps_that_fall_past_the_edge(model):
         nlp = HorizonNLP(3, model, LIM, RECEDING)
         target = {"x": z0[0] + 4.0, "xd_band": (0.9, 1.3), "y_rel_min": 1.1}
         nlp.set_problem(np.array(z0), view, target, regions.foothold_boxes(view, seq),
-                        regions.clearances(view, seq))
+                        regions.clearances(view, seq, z0[0]))
         assert list(np.isfinite(nlp.cl[rows])) == binding, (z0, seq)
+
+
+def test_clearance_counts_only_tops_that_can_lie_under_the_fall():
+    """Down a flight of stairs, the foot landing on the third flight must
+    clear the second; the first is under the fall only if the step starts
+    above it (its apex, or the previous foothold, before its end)."""
+    terr = Terrain([[0.0, 2.0, 0.7], [2.0, 3.0, 0.5], [3.0, 9.0, 0.3]])
+    assert np.allclose(terr.safe_intervals()[:, 0], [0.1, 2.1, 3.1])
+    # first step from an apex above the second flight, or above the first
+    assert regions.clearances(terr, (2,), 2.5)[0].tolist() == [3.0, 0.5]
+    assert regions.clearances(terr, (2,), 1.0)[0].tolist() == [3.0, 0.7]
+    # a later step: from a foothold on the second flight, or on the first
+    assert regions.clearances(terr, (1, 2), 0.0)[1].tolist() == [3.0, 0.5]
+    assert regions.clearances(terr, (0, 2), 0.0)[1].tolist() == [3.0, 0.7]
 
 
 def test_final_plan_below_a_stair_down_is_feasible():

@@ -124,7 +124,8 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
         seq = regions.sequence_of(terr, w0.reshape(N, NV)[:, XC], tol=chk.FOOTHOLD_TOLERANCE)
         if seq is None:   # a repaired foothold just outside its interval
             continue
-        boxes, clear = regions.foothold_boxes(terr, seq), regions.clearances(terr, seq)
+        boxes = regions.foothold_boxes(terr, seq)
+        clear = regions.clearances(terr, seq, z0[0])
         W, res, usable = solve(z0, w0.reshape(N, NV), boxes, clear, BASELINE_MAX_ITER)
         if usable and (best is None or res.f < best[0]):
             best = (float(res.f), rh.horizon, W, boxes, clear)

@@ -229,7 +229,7 @@ class HorizonPlanner:
             # warm start first: its solution is the usual winner
             for seq, (w_start, warm) in sorted(starts.items(), key=lambda kv: not kv[1][1]):
                 nlp.set_problem(z0, view, target, regions.foothold_boxes(view, seq),
-                                regions.clearances(view, seq))
+                                regions.clearances(view, seq, z0[0]))
                 w_start = np.clip(w_start, nlp.xl, nlp.xu)
                 if not warm:
                     solver.reset_hessian()

@@ -135,16 +135,23 @@ def cold_start(z0, view, N, x_end, ranges, v_range, final_state=None):
     return w
 
 
-def clearances(view, seq):
+def clearances(view, seq, x0):
     """Per foothold (x_L, H): the left end of its block and the highest top
-    among the blocks just before it (within a step's reach) if that top is
-    above the landing block's, else H = -inf (nothing to clear)."""
+    among the blocks before it that can lie under the foot's fall, if that
+    top is above the landing block's, else H = -inf (nothing to clear).
+
+    The fall of step i starts past its apex, which lies past the previous
+    foothold (for the first step, at x0); so only blocks whose right end
+    lies beyond the previous foothold's interval (beyond x0), and within
+    CLEARANCE_REACH of x_L, count.
+    """
     safe = view.safe_intervals()[list(seq)]
     tops = block_tops_of(view, safe)
     blocks = view.blocks
     out = np.empty((len(seq), 2))
     for i, (xl, xr, h) in enumerate(tops):
-        before = blocks[(blocks[:, 1] <= xl + 1e-12) & (blocks[:, 1] > xl - CLEARANCE_REACH)]
+        start = max(xl - CLEARANCE_REACH, x0 if i == 0 else safe[i - 1, 0])
+        before = blocks[(blocks[:, 1] <= xl + 1e-12) & (blocks[:, 1] > start)]
         H = before[:, 2].max() if before.shape[0] else -np.inf
         out[i] = (xl, H if H > h else -np.inf)
     return out

@@ -28,7 +28,10 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
                 exceeds that block's top by CLEARANCE (the paper's edge
                 margins alone let the foot strike a stair edge). Only for a
                 step whose fall can begin before x_L: not when the previous
-                foothold (the apex, for the first step) is already past it;
+                foothold (the apex, for the first step) is already past it.
+                Clipping the distance at 0 keeps the row C^1 and, for a foot
+                that starts past x_L, asks its apex height to clear the top:
+                conservative, as the exact map only walks the foot forward;
 - validity      the model's margins G(S_i) >= 0 (takeoff forward, vertical
                 and leg speed: where the exact map succeeds);
 - domain        bounds on xd_i and v_i: the model's sampled box;

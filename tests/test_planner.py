@@ -229,6 +229,14 @@ def test_surrogate_planner_arrives_on_several_seeds(kind):
         assert_arrived_safely(run(terr, planner="surrogate"), terr)
 
 
+def test_preview_of_six_crosses_stepping_stones_seed_9():
+    """With the duals of iteration-limited QPs taken as multipliers, a
+    start here blew its Newton Hessian up to 1e29, the replan found only a
+    near miss, and the run fell in a ditch at x = 6."""
+    terr = Terrain.generate("stones", seed=9)
+    assert_arrived_safely(run(terr, planner="surrogate", horizon=6.0), terr)
+
+
 def test_baseline_reaches_the_end_of_stepping_stones():
     """Executed open loop, the baseline's surrogate plan drifted into a
     ditch on this terrain; re-solved from each apex reached, it arrives, and

@@ -331,6 +331,20 @@ def test_max_iter_status():
     assert res.evaluations == problem.calls
 
 
+def test_only_solved_qps_give_multipliers():
+    """An iteration-limited ADMM still gives a step, but its duals are not
+    taken as multiplier estimates (in the planner they fed back through the
+    Newton Hessian and blew up): with every QP cut at 25 ADMM iterations the
+    estimates stay at their start, zero; with solved QPs they move."""
+    cut = SQPSolver(hs071(), max_iter=5, osqp_settings={"max_iter": 25, "eps_abs": 1e-14,
+                                                        "eps_rel": 1e-14, "polishing": False})
+    res = cut.solve(HS071_START)
+    assert not res.success and res.evaluations > 1     # steps were taken
+    assert np.all(res.y == 0.0)
+    full = SQPSolver(hs071(), max_iter=5).solve(HS071_START)
+    assert np.abs(full.y).max() > 1e-3
+
+
 def test_inconsistent_linearisation_is_relaxed():
     # c = x0 x1 >= 1 has a zero gradient at the origin: the QP is infeasible
     # there, and the relaxed QP (theta = 0) must move off the degenerate point.

@@ -53,7 +53,9 @@ yet taken, ``(1 - alpha) p``, and the previous QP multipliers.
 OSQP outcomes are handled as follows:
 
 * solved, solved-inaccurate, iteration or time limit: the step is used if it
-  is finite; the line search is the judge of its quality.
+  is finite; the line search is the judge of its quality. Only a solved
+  QP's multipliers become the new estimates: after the others the previous
+  ones are kept.
 * primal infeasible (the linearised constraints are inconsistent): the
   violated part of each constraint's linearisation is relaxed, i.e. the QP
   asks to remove only a fraction ``theta`` of the current violation, for
@@ -192,6 +194,7 @@ _QP_INFEASIBLE = frozenset(int(s) for s in (
     osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
     osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
 ))
+_QP_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
 
 # Hot-loop idiom, measured at n = 20: the ndarray methods (.dot, .max, .take)
@@ -653,6 +656,7 @@ class SQPSolver:
             p = np.array(res.x)
             y = np.array(res.y)
             if math.isfinite(float(p.dot(p)) + float(y.dot(y))):
+                self._qp_solved = status == _QP_SOLVED
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
@@ -959,15 +963,22 @@ class SQPSolver:
             alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
             relax_start = max(relax - 1, 0)
             stalled = stalled + 1 if RELAXATION[relax] <= STALL_THETA else 0
-            y = yq
-            jty_new = self._jt(jd_new, yq_c)
+            if self._qp_solved:
+                y = yq
+            else:
+                # Keep y: the duals of an unfinished ADMM can be far off, and
+                # through the Newton Hessian of the next iteration they fed
+                # back (a worse QP, worse duals: its eigenvalues grew from 60
+                # to 1e29 in 20 iterations on one start).
+                jty = self._jt(jd, y[:m])
+            jty_new = self._jt(jd_new, y[:m])
             grad_lag_new = g_new + jty_new
             if self.hessian_mode == "bfgs":
                 self._bfgs_update(x_new - x, grad_lag_new - (g + jty))
             x, f, g, c, jd = x_new, f_new, g_new, c_new, jd_new
             # The linear model says (1 - alpha) p of this step remains.
             p_ws = (1.0 - alpha) * p
-            grad_lag_new += yq[m:]
+            grad_lag_new += y[m:]
             if self._kkt_test(x, c, grad_lag_new, y):
                 status = "converged"
             elif self.stall_iterations is not None and stalled >= self.stall_iterations:

@@ -33,6 +33,7 @@ def main():
     print("| --- |" + " --- |" * (len(args.horizons) + 2))
     flat = run(Terrain.flat(), planner=args.planner, horizon=args.horizons[0])
     ratios = {k: [] for k in KINDS}     # receding / baseline - 1, every horizon
+    by_horizon = {h: [] for h in args.horizons}   # the same, per horizon
     mcots = {k: [] for k in KINDS}      # first horizon's MCOT, runs that arrived
     failed = {k: 0 for k in KINDS}      # runs (any horizon or baseline) that did not arrive
     for kind in KINDS:
@@ -57,6 +58,9 @@ def main():
             if b is not None and b.success:
                 r = np.array([x.mcot for x in runs.values() if x.success]) / b.mcot - 1
                 ratios[kind].extend(r)
+                for h, x in runs.items():
+                    if x.success:
+                        by_horizon[h].append(x.mcot / b.mcot - 1)
                 versus = f"{100 * r.min():+.1f} % to {100 * r.max():+.1f} %"
             print(f"| {kind} {seed} | " + " | ".join(cells) + f" | {base} | {versus} |",
                   flush=True)
@@ -74,6 +78,12 @@ def main():
         m = np.mean(mcots[kind]) if mcots[kind] else np.nan
         print(f"| {kind} | {within} | {med} | {m:.4f} | {100 * (m / flat.mcot - 1):+.1f} % "
               f"| {failed[kind]} |")
+    print()
+    for h, r in by_horizon.items():
+        if r:
+            r = np.array(r)
+            print(f"horizon {h:g}: median {100 * np.median(r):+.1f} % against the baseline, "
+                  f"within 5 %: {np.sum(np.abs(r) <= WITHIN)} of {r.size}")
 
 
 if __name__ == "__main__":

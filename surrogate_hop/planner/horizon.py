@@ -22,8 +22,12 @@ SQP_ABANDON = (20, 1e-2)  # drop a start still this infeasible after this many i
 # Budget of one start: (max SQP iterations, abandon rule, stall rule; see
 # sqp.py). Once a replan has a usable plan, the starts after it get the
 # smaller one; before that, a start that ends as a near miss may be all the
-# replan gets, and no stalled start is cut short.
-BUDGET_FIRST = (SQP_MAX_ITER, SQP_ABANDON, None)
+# replan gets, so it may go on longer while infeasible. Stalled starts are
+# cut short in both: on the 150 benchmark terrains, cutting them before the
+# first plan too saved 6 % of the SQP iterations and moved the MCOT of 17
+# runs by under 0.1 % (abandoning at 12 instead of 20 saved 10 % but lost
+# stones seed 42).
+BUDGET_FIRST = (SQP_MAX_ITER, SQP_ABANDON, STALL_ITERATIONS)
 BUDGET_WITH_PLAN = (40, (12, 1e-2), STALL_ITERATIONS)
 QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing refines
 SQP_TOL_FEAS = 1e-9

@@ -912,6 +912,7 @@ class SQPSolver:
                         matrices = True
                     continue
                 self._y_last = y_ws = yq
+                qp_solved = self._qp_solved   # (a second-order correction's QP resets it)
                 yq_c = yq[:m]
                 # KKT test at the current point with the new multipliers.
                 jty = self._jt(jd, yq_c)
@@ -963,7 +964,7 @@ class SQPSolver:
             alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
             relax_start = max(relax - 1, 0)
             stalled = stalled + 1 if RELAXATION[relax] <= STALL_THETA else 0
-            if self._qp_solved:
+            if qp_solved:
                 y = yq
             else:
                 # Keep y: the duals of an unfinished ADMM can be far off, and

@@ -174,8 +174,9 @@ def build_parser():
                    help="step model inside the planner (the plant is always the exact map)")
     p.add_argument("--horizon", type=float, default=4.0, help="preview distance (default 4)")
     p.add_argument("--baseline", action="store_true",
-                   help="full-horizon optimisation of the whole terrain at once (started from "
-                        "a receding-horizon run), executed with exact checks")
+                   help="full-horizon optimisation of the whole terrain at once (refining "
+                        "the receding-horizon runs at horizons 4, 6 and 8 and keeping the "
+                        "cheapest), executed with exact checks and re-solved from each apex")
     p.add_argument("--surrogate", help="surrogate file (default: the shipped one)")
     p.add_argument("--leg-length", type=float, default=1.0,
                    help="leg length in metres, for the real-time budget (default 1)")

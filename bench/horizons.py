@@ -12,8 +12,8 @@ import argparse
 
 import numpy as np
 
-from surrogate_hop.planner import run, run_baseline
 from surrogate_hop.errors import SurrogateHopError
+from surrogate_hop.planner import run, run_baseline
 from surrogate_hop.terrain import Terrain
 
 KINDS = ("stones", "stairs", "mixed")

@@ -964,18 +964,19 @@ class SQPSolver:
             alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
             relax_start = max(relax - 1, 0)
             stalled = stalled + 1 if RELAXATION[relax] <= STALL_THETA else 0
+            # Only a solved QP's duals become the multipliers: those of an
+            # unfinished ADMM can be far off, and through the Newton Hessian
+            # of the next iteration they fed back (a worse QP, worse duals:
+            # its eigenvalues grew from 60 to 1e29 in 20 iterations on one
+            # start).
             if qp_solved:
                 y = yq
-            else:
-                # Keep y: the duals of an unfinished ADMM can be far off, and
-                # through the Newton Hessian of the next iteration they fed
-                # back (a worse QP, worse duals: its eigenvalues grew from 60
-                # to 1e29 in 20 iterations on one start).
-                jty = self._jt(jd, y[:m])
             jty_new = self._jt(jd_new, y[:m])
             grad_lag_new = g_new + jty_new
             if self.hessian_mode == "bfgs":
-                self._bfgs_update(x_new - x, grad_lag_new - (g + jty))
+                # both gradients of the Lagrangian with the same multipliers
+                jty_old = jty if qp_solved else self._jt(jd, y[:m])
+                self._bfgs_update(x_new - x, grad_lag_new - (g + jty_old))
             x, f, g, c, jd = x_new, f_new, g_new, c_new, jd_new
             # The linear model says (1 - alpha) p of this step remains.
             p_ws = (1.0 - alpha) * p

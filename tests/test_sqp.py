@@ -345,9 +345,10 @@ def test_only_solved_qps_give_multipliers():
     assert np.abs(full.y).max() > 1e-3
 
 
-def test_inconsistent_linearisation_is_relaxed():
+def test_inconsistent_linearisation_at_a_degenerate_point_is_left():
     # c = x0 x1 >= 1 has a zero gradient at the origin: the QP is infeasible
-    # there, and the relaxed QP (theta = 0) must move off the degenerate point.
+    # there and the restoration step is zero, so the held QP must move off
+    # the degenerate point along the objective.
     def fun(x):
         f = (x[0] - 2) ** 2 + (x[1] - 0.5) ** 2
         g = np.array([2 * (x[0] - 2), 2 * (x[1] - 0.5)])
@@ -374,9 +375,29 @@ def test_user_errors_raise_package_error():
     assert isinstance(hs071(), sqp.SQPProblem)
 
 
+def test_restoration_step_is_the_bounded_gauss_newton_step():
+    # x0 + x1^2 = 3 from (0, 0.1) in the box [0, 1] x [0, 2]: the linearised
+    # equality asks p0 + 0.2 p1 = 2.99, out of reach inside the box (at most
+    # 1.38), so the QP is infeasible. The least-squares step of the violation
+    # then goes to the box's corner (1, 2), where the linearisation is
+    # consistent again; the solve ends on the constraint, at the point of
+    # least objective (x1 as small as it can be: x0 = 1, x1 = sqrt 2).
+    def fun(x):
+        return (1e-3 * x[1] ** 2, np.array([0.0, 2e-3 * x[1]]),
+                np.array([x[0] + x[1] ** 2]), np.array([[1.0, 2.0 * x[1]]]))
+
+    problem = DenseProblem(2, 1, fun, xl=[0, 0], xu=[1, 2], cl=[3.0], cu=[3.0])
+    first = SQPSolver(problem, max_iter=1).solve(np.array([0.0, 0.1]))
+    np.testing.assert_allclose(first.x, [1.0, 2.0], atol=1e-6)
+    res = SQPSolver(problem).solve(np.array([0.0, 0.1]))
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, [1.0, np.sqrt(2.0)], atol=1e-6)
+
+
 def test_inconsistent_constraints_report_infeasible():
-    # x0 >= 1 and x0 <= 0 cannot both hold: every relaxation with theta > 0
-    # is infeasible and theta = 0 gives p = 0 at an infeasible point.
+    # x0 >= 1 and x0 <= 0 cannot both hold: the QP is infeasible and the
+    # restoration step (to x0 = 0.5, where the l1 violation is the same)
+    # cannot lower the merit.
     def fun(x):
         return x @ x, 2 * x, np.array([x[0], x[0]]), np.array([[1.0, 0], [1, 0]])
 
@@ -386,10 +407,11 @@ def test_inconsistent_constraints_report_infeasible():
     assert res.max_violation > 0.1
 
 
-def _stalling_problem():
-    # x0 >= 1 and x0 <= 0 again, now beside a Rosenbrock valley in (x1, x2):
-    # only theta = 0 is ever consistent, yet each step still lowers the
-    # objective, so nothing but the stall rule ends the solve early.
+def _degenerate_problem():
+    # x0 >= 1 and x0 <= 0 again, from x0 = 0.5 (the least-squares point),
+    # now beside a Rosenbrock valley in (x1, x2): the restoration step is
+    # zero, only the held QP is consistent, and each of its steps still
+    # lowers the objective.
     def fun(x):
         r = 1.0 - x[1]
         s = x[2] - x[1] ** 2
@@ -400,28 +422,42 @@ def _stalling_problem():
     return DenseProblem(3, 2, fun, cl=[1.0, -np.inf], cu=[np.inf, 0.0])
 
 
-def test_stalled_start_stops_early_and_the_ladder_restarts_near_its_rung():
+def test_stationary_violation_ends_a_multi_start_at_once():
     x0 = np.array([0.5, -1.2, 1.0])
-    stopped = SQPSolver(_stalling_problem(), max_iter=200,
+    stopped = SQPSolver(_degenerate_problem(), max_iter=200,
+                        stall_iterations=sqp.STALL_ITERATIONS).solve(x0)
+    assert stopped.status == "infeasible" and stopped.iterations == 1
+    full = SQPSolver(_degenerate_problem(), max_iter=200).solve(x0)  # held QPs
+    assert full.status == "infeasible"
+    assert full.iterations > 4 * sqp.STALL_ITERATIONS
+    assert full.f < 0.5 * stopped.f        # the held steps went down the valley
+    np.testing.assert_allclose(full.x[0], 0.5)   # ... holding the violation
+
+
+def _slow_restoration_problem():
+    # exp(x0) = 1e6 from x0 = 0 in [0, 20]: the linearisation reaches at
+    # most exp(x0) (1 + 20 - x0), far below 1e6, so the QPs are infeasible
+    # and each restoration step is predicted to remove a few 1e-5 of the
+    # violation; the line search then takes a short part of it. The solve
+    # creeps up to x0 = ln 1e6 unless the stall rule stops it.
+    def fun(x):
+        e = np.exp(x[0])
+        return 0.0, np.zeros(1), np.array([e]), np.array([[e]])
+
+    return DenseProblem(1, 1, fun, xl=[0.0], xu=[20.0], cl=[1e6], cu=[1e6])
+
+
+def test_stalled_restoration_stops_early():
+    x0 = np.zeros(1)
+    stopped = SQPSolver(_slow_restoration_problem(), max_iter=200,
                         stall_iterations=sqp.STALL_ITERATIONS).solve(x0)
     assert stopped.status == "infeasible"
     assert stopped.iterations == sqp.STALL_ITERATIONS
-    solver = SQPSolver(_stalling_problem(), max_iter=200)   # never stops early
-    qp_solves = []
-    original_solve = solver.qp.solve
-
-    def counting_solve(**kw):
-        qp_solves.append(1)
-        return original_solve(**kw)
-
-    solver.qp.solve = counting_solve
-    full = solver.solve(x0)
-    assert full.status == "infeasible"
-    assert full.iterations > 4 * sqp.STALL_ITERATIONS
-    # From the second iteration on, the ladder starts one rung above
-    # theta = 0 instead of at theta = 1: two QPs an iteration (and the odd
-    # second-order correction), not the four of the whole ladder.
-    assert len(qp_solves) < 3 * full.iterations
+    assert 0.0 < stopped.x[0] < np.log(1e6) - 1.0   # steps were taken
+    full = SQPSolver(_slow_restoration_problem(), max_iter=200).solve(x0)
+    assert full.success, full.status
+    np.testing.assert_allclose(full.x[0], np.log(1e6), rtol=1e-8)
+    assert full.iterations > 2 * sqp.STALL_ITERATIONS
 
 
 def test_line_search_failure_is_reported_and_counted():

@@ -57,17 +57,43 @@ OSQP outcomes are handled as follows:
   QP's multipliers become the new estimates: after the others the previous
   ones are kept.
 * primal infeasible (the linearised constraints are inconsistent): the
-  violated part of each constraint's linearisation is relaxed, i.e. the QP
-  asks to remove only a fraction ``theta`` of the current violation, for
-  ``theta`` in :data:`RELAXATION` ending with 0 (then ``p = 0`` is feasible).
-  If even that fails, or the relaxed step cannot lower the merit at an
-  infeasible point (after the retries below), the status is ``"infeasible"``:
-  the point is (locally) a stationary point of the constraint violation.
-  After a relaxed step the next iteration starts the ladder one rung above
-  the one that worked (an inconsistent linearisation tends to stay so), and
-  with ``stall_iterations`` set (the planner uses :data:`STALL_ITERATIONS`),
-  a solve in which only ``theta <= STALL_THETA`` worked for that many
-  consecutive iterations stops as ``"infeasible"``.
+  iteration takes a restoration step instead, the Gauss-Newton step of the
+  violation (``_solve_restoration_qp``):
+
+  .. math::
+
+      \min_p \tfrac12 \|c_V + J_V p - b_V\|^2 + \tfrac\delta2 \|p\|^2
+      \quad\text{s.t.}\quad c_l - c \le J_S p \le c_u - c,
+      \qquad x_l - x \le p \le x_u - x,
+
+  where ``V`` are the equality rows and the violated inequality rows (``b``
+  the bound each should meet) and ``S`` the satisfied inequality rows, which
+  stay satisfied to first order. ``p = 0`` is feasible, so this QP always has
+  a solution, and it removes as much of the violation as the linearisation
+  allows, in one step. It is judged by the same l1 merit line search, keeps
+  the multipliers, and the next iteration tries the ordinary QP again. If
+  the merit cannot be lowered along it, the status is ``"infeasible"``: the
+  point is (locally) a stationary point of the violation. If the step
+  removes (next to) none of the violation in the linear model (its
+  linearisation is stationary, e.g. its gradient vanishes, as at a
+  degenerate point), the held QP follows: the ordinary QP with each violated
+  row allowed its current violation, so ``p = 0`` is feasible and the step
+  moves on the objective alone; if that fails too (after the retries
+  below), the status is ``"infeasible"``. A multi-start can drop a
+  hopeless start: with ``stall_iterations`` set (the planner uses
+  :data:`STALL_ITERATIONS`) the status is ``"infeasible"`` at once instead
+  of the held QP (on 30 benchmark terrains the held QPs cost 30 % more ADMM
+  iterations and raised the mean MCOT by 0.4 %), and so it is for a solve
+  whose restoration steps are predicted to remove less than
+  :data:`STALL_FRACTION` of the violation for that many consecutive
+  iterations.
+
+  (This replaced a ladder of QPs asking to remove the fractions 1, 0.1,
+  0.01 and 0 of each violation: most inconsistent linearisations then took
+  the rung 0.1 and removed a tenth of the violation per iteration. On 30
+  benchmark terrains the restoration step took 28 % fewer SQP iterations
+  and 56 % fewer ADMM iterations, and infeasible starts ended after 5
+  iterations instead of 9.)
 * dual infeasible, non-convex or any other failure: ``B`` is replaced by a
   multiple of the identity (a steepest-descent-like step, see
   :data:`REGULARISATION_BOOST`) and the QP is solved again; after
@@ -104,12 +130,14 @@ linear model of ``phi``, ``D = g'p + mu (||viol(c + J p)||_1 -
 at ``alpha = 1``, takes the minimiser of the quadratic interpolant of
 ``phi(x + alpha p)`` safeguarded to ``[0.1, 0.5] alpha``, and stops after
 ``max_line_search`` trials.  A failed line search triggers the same
-regularised retry as a failed QP, then the status ``"line_search_failed"``.
-A step with ``D >= 0`` (possible only through QP inexactness or the
-``theta = 0`` relaxation) is not searched but counts as a failed search, since
-accepting tiny steps within rounding noise would stall the method.
-When the full step fails the Armijo test, one second-order correction is
-tried before backtracking (the Maratos effect; ``_second_order_correction``).
+regularised retry as a failed QP, then the status ``"line_search_failed"``
+(after a restoration step: ``"infeasible"`` at once, see above).
+A step with ``D >= 0`` (possible only through QP inexactness or a
+restoration step that removes no violation) is not searched but counts as a
+failed search, since accepting tiny steps within rounding noise would stall
+the method. When the full step of an ordinary QP fails the Armijo test, one
+second-order correction is tried before backtracking (the Maratos effect;
+``_second_order_correction``).
 
 Convergence
 -----------
@@ -196,6 +224,9 @@ _QP_INFEASIBLE = frozenset(int(s) for s in (
 ))
 _QP_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
+# The QP of an iteration: the ordinary one; the restoration QP, when that is
+# infeasible; the held QP, when the restoration step cannot lower the merit.
+_ORDINARY, _RESTORE, _HOLD = 0, 1, 2
 
 # Hot-loop idiom, measured at n = 20: the ndarray methods (.dot, .max, .take)
 # and the bare np.add.reduce skip numpy's Python-level dispatch, which costs
@@ -219,16 +250,19 @@ MERIT_RHO = 0.5             # share of the violation decrease the penalty must c
 MERIT_ROUNDOFF = 1e2 * np.finfo(float).eps  # merit noise tolerated in Armijo
 
 # --- recovery ---------------------------------------------------------------
-# Fractions of the current constraint violation the relaxed QP asks to remove
-# when the linearisation is inconsistent; 0 keeps the linearised violation
-# constant, for which p = 0 is always feasible.
-RELAXATION = (1.0, 0.1, 0.01, 0.0)
-# A start whose linearised constraints cannot remove even the fraction 0.1 of
-# its violation (only theta <= STALL_THETA works) in STALL_ITERATIONS
-# consecutive iterations is taken as infeasible: on the planner's problems no
-# solve that converged ever needed that twice in a row, and those that did
-# went on for many iterations without becoming feasible.
-STALL_THETA = 0.01
+# Levenberg-Marquardt term of the restoration QP, relative to the largest
+# diagonal entry of J_V'J_V: it makes the step the least-norm one where the
+# violated rows leave directions free (1e-5 lowered the MCOT less and cost
+# 18 % more ADMM iterations on 30 benchmark terrains).
+RESTORATION_REG = 1e-8
+# A start whose restoration steps are predicted to remove less than
+# STALL_FRACTION of its violation in STALL_ITERATIONS consecutive iterations
+# is taken as infeasible: the linearisation then cannot even approach the
+# constraints (0.05 and 0.3 did no better on 30 benchmark terrains).
+STALL_FRACTION = 0.1
+# A restoration step predicted to remove less than this fraction of the
+# violation finds its linearisation stationary (the held QP follows).
+RESTORATION_STATIONARY = 1e-6
 STALL_ITERATIONS = 2
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
@@ -386,9 +420,9 @@ class SQPSolver:
         ``(k, v)``: give up (status ``"abandoned"``) once ``k`` iterations
         are done and the scaled constraint violation still exceeds ``v``.
     stall_iterations : int, optional
-        Stop as ``"infeasible"`` after this many consecutive iterations in
-        which only ``theta <= STALL_THETA`` worked (a multi-start's cut;
-        default: never).
+        Stop as ``"infeasible"`` after this many consecutive restoration
+        steps predicted to remove less than :data:`STALL_FRACTION` of the
+        violation (a multi-start's cut; default: never).
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
         iteration ``problem.hessian(x, y_c)`` returns the dense Hessian of
@@ -522,6 +556,8 @@ class SQPSolver:
         if osqp_settings:
             settings.update(osqp_settings)
         self.osqp_settings = settings
+        self._polishing = bool(settings.get("polishing"))
+        self._J_work = np.zeros((m, n))   # dense Jacobian of a restoration QP
         self.qp = osqp.OSQP()
         try:
             self.qp.setup(P, self._q, A, np.full(m + n, -1.0),
@@ -622,8 +658,12 @@ class SQPSolver:
         return True
 
     # -- QP ------------------------------------------------------------------
-    def _solve_qp(self, g, c, jd, x, theta, matrices, p_ws, y_ws):
-        """Load the QP at ``x`` into OSQP, solve it; (code, p, y)."""
+    def _solve_qp(self, g, c, jd, x, matrices, p_ws, y_ws, hold=False):
+        """Load the QP at ``x`` into OSQP, solve it; (code, p, y).
+
+        ``hold``: the violated rows' linearisations may keep their current
+        violation (not grow it), so ``p = 0`` is feasible.
+        """
         m = self.m
         l, u = self._l, self._u
         if matrices:
@@ -635,10 +675,9 @@ class SQPSolver:
         np.subtract(self._cu, c, out=uc)
         np.subtract(self._xl, x, out=l[m:])
         np.subtract(self._xu, x, out=u[m:])
-        if theta < 1.0:
-            # Ask to remove only the fraction theta of each violation.
-            lc[lc > 0.0] *= theta
-            uc[uc < 0.0] *= theta
+        if hold:
+            np.minimum(lc, 0.0, out=lc)
+            np.maximum(uc, 0.0, out=uc)
         # The pattern is frozen at setup: the data arrays must match it.
         assert self._Px.size == self.P_nnz and self._Ax.size == self.A_nnz
         if matrices:
@@ -660,6 +699,52 @@ class SQPSolver:
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
+    def _solve_restoration_qp(self, c, jd, x, p_ws, y_ws):
+        """The Gauss-Newton step of the violation (module docstring); (code, p).
+
+        Same OSQP instance and patterns: the violated rows move from the
+        constraints into the cost (their bounds become infinite), so only the
+        values of ``P``, ``q``, ``l`` and ``u`` change.
+        """
+        m = self.m
+        l, u = self._l, self._u
+        lc, uc = l[:m], u[:m]
+        np.subtract(self._cl, c, out=lc)
+        np.subtract(self._cu, c, out=uc)
+        np.subtract(self._xl, x, out=l[m:])
+        np.subtract(self._xu, x, out=u[m:])
+        above = uc < 0.0
+        rows = above | (lc > 0.0) | self._eq_mask
+        # residual c - b of each row in V: b the upper bound where c is
+        # above it, else the lower one (equality rows: cl == cu)
+        r = np.where(above, -uc, -lc)[rows]
+        Jd = self._J_work
+        Jd[self._jac_rows, self._jac_cols] = jd
+        Jv = Jd[rows]
+        P = Jv.T @ Jv
+        P.flat[:: self.n + 1] += RESTORATION_REG * max(float(P.diagonal().max()), 1e-300)
+        P.take(self._P_flat, out=self._Px)
+        self._Ax[self._jac_pos] = jd
+        np.dot(Jv.T, r, out=self._q)
+        lc[rows] = -np.inf
+        uc[rows] = np.inf
+        self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=l, u=u)
+        self.qp.warm_start(x=p_ws, y=y_ws)
+        if self._polishing:
+            # a restoration QP may have no active row, which makes osqp print
+            # "Polishing not needed" (osqp/osqp#785); its step needs no polish
+            self.qp.update_settings(polishing=False)
+        res = self.qp.solve(raise_error=False)
+        if self._polishing:
+            self.qp.update_settings(polishing=True)
+        self._n_qp_iter += int(res.info.iter)
+        self._qp_solved = False     # no multipliers of the NLP in this QP
+        if int(res.info.status_val) in _QP_USABLE:
+            p = np.array(res.x)
+            if math.isfinite(float(p.dot(p))):
+                return _QP_OK, p
+        return _QP_FAILED, None
+
     def _second_order_correction(self, x, p, c_trial, phi0, decrease, noise, mu):
         """Try the full step corrected for the constraints' curvature.
 
@@ -672,7 +757,7 @@ class SQPSolver:
         """
         g, c, jd, yq = self._soc_data
         c_soc = c_trial - self._jp(jd, p)
-        code, p2, _ = self._solve_qp(g, c_soc, jd, x, 1.0, False, p, yq)
+        code, p2, _ = self._solve_qp(g, c_soc, jd, x, False, p, yq)
         if code != _QP_OK:
             return None
         xt = x + p2
@@ -747,7 +832,7 @@ class SQPSolver:
             phit = out[0] + mu * viol
             if phit <= phi0 + alpha * decrease + noise:
                 return alpha, xt, out, viol
-            if alpha == 1.0 and self.second_order_correction:
+            if alpha == 1.0 and self.second_order_correction and self._soc_data is not None:
                 soc = self._second_order_correction(x, p, out[2], phi0, decrease, noise, mu)
                 if soc is not None:
                     return soc
@@ -841,8 +926,9 @@ class SQPSolver:
         t_start = time.perf_counter()
         n, m = self.n, self.m
         self._read_bounds()
+        self._eq_mask = self._cl == self._cu
         if self.hessian_mode == "exact":
-            self._eq_rows = np.flatnonzero(self._cl == self._cu)
+            self._eq_rows = np.flatnonzero(self._eq_mask)
             if not hasattr(self, "_J_dense"):
                 self._J_dense = np.zeros((m, n))
         x = np.array(x0, dtype=float).reshape(-1)
@@ -873,10 +959,7 @@ class SQPSolver:
         mu = 0.0
         iterations = 0
         tol_step = self.tol_step
-        # An inconsistent linearisation tends to stay so for a few
-        # iterations: the ladder restarts one rung above the last that worked.
-        relax_start = 0
-        stalled = 0   # consecutive iterations that could not remove STALL_THETA of the violation
+        stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
         while status is None:
             if iterations == self.max_iter:
                 status = "max_iter"
@@ -888,20 +971,24 @@ class SQPSolver:
                 status = "abandoned"
                 break
             iterations += 1
-            relax = relax_start
+            stage = _ORDINARY
             recoveries = 0
             matrices = True
             if self.hessian_mode == "exact":
                 self._set_exact_hessian(x, y[:m], jd)
             step = None
             while step is None and status is None:
-                code, p, yq = self._solve_qp(g, c, jd, x, RELAXATION[relax],
-                                             matrices, p_ws, y_ws)
+                restoring = stage == _RESTORE
+                if restoring:
+                    code, p = self._solve_restoration_qp(c, jd, x, p_ws, y_ws)
+                    yq = y     # the multipliers stay as they are
+                else:
+                    code, p, yq = self._solve_qp(g, c, jd, x, matrices, p_ws, y_ws,
+                                                 hold=stage == _HOLD)
                 if code == _QP_PRIMAL_INFEASIBLE:
-                    relax += 1
-                    matrices = False
-                    if relax == len(RELAXATION):
+                    if stage == _HOLD:     # p = 0 is feasible: only in rounding
                         status = "infeasible"
+                    stage = _RESTORE
                     continue
                 if code == _QP_FAILED:
                     if recoveries == MAX_RECOVERY:
@@ -911,15 +998,30 @@ class SQPSolver:
                         self._regularise(recoveries)
                         matrices = True
                     continue
-                self._y_last = y_ws = yq
+                if not restoring:
+                    self._y_last = y_ws = yq
                 qp_solved = self._qp_solved   # (a second-order correction's QP resets it)
                 yq_c = yq[:m]
-                # KKT test at the current point with the new multipliers.
+                # KKT test at the current point with the new multipliers (a
+                # restoration step is taken only at an infeasible point).
                 jty = self._jt(jd, yq_c)
-                if self._kkt_test(x, c, g + jty + yq[m:], yq):
+                if not restoring and self._kkt_test(x, c, g + jty + yq[m:], yq):
                     y = yq
                     status = "converged"
                     break
+                viol_model = self._violation_l1(c + self._jp(jd, p))
+                if restoring and (float(abs(p).max()) <= tol_step or
+                                  viol_model > (1.0 - RESTORATION_STATIONARY) * viol):
+                    # The violation's linearisation is stationary (its
+                    # gradient vanishes, say). A multi-start drops the
+                    # start; otherwise move on the objective instead,
+                    # holding the violation.
+                    if self.stall_iterations is not None:
+                        status = "infeasible"
+                        break
+                    stage = _HOLD
+                    matrices = True
+                    continue
                 if float(abs(p).max()) <= tol_step:
                     y = yq
                     self._passed = None    # measures not computed: see below
@@ -939,18 +1041,21 @@ class SQPSolver:
                                     / ((1.0 - MERIT_RHO) * viol))
                 mu = max(mu_needed, MERIT_MU_RELAX * mu
                          + (1.0 - MERIT_MU_RELAX) * mu_needed)
-                slope = float(g.dot(p)) + mu * (
-                    self._violation_l1(c + self._jp(jd, p)) - viol)
+                slope = float(g.dot(p)) + mu * (viol_model - viol)
                 # A step that the linear model says cannot lower the merit is
                 # not searched: tiny accepted steps would stall the method.
-                self._soc_data = (g, c, jd, yq)
+                # (The second-order correction re-solves the ordinary QP: not
+                # for restoration steps.)
+                self._soc_data = None if restoring else (g, c, jd, yq)
                 step = (self._line_search(x, p, f + mu * viol, slope, mu)
                         if slope < 0.0 else None)
                 if step is None:
-                    if recoveries == MAX_RECOVERY:
-                        # No progress from a relaxed QP at an infeasible point:
-                        # the violation is (locally) stationary.
-                        infeasible = (relax > 0 and
+                    if restoring:
+                        # The violation's own Gauss-Newton step cannot lower
+                        # it: (locally) a stationary point of the violation.
+                        status = "infeasible"
+                    elif recoveries == MAX_RECOVERY:
+                        infeasible = (stage == _HOLD and
                                       self._feasibility(c) > self.tol_feas)
                         status = ("infeasible" if infeasible
                                   else "line_search_failed")
@@ -961,9 +1066,10 @@ class SQPSolver:
             if status is not None:
                 break
 
+            viol_before = viol
             alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
-            relax_start = max(relax - 1, 0)
-            stalled = stalled + 1 if RELAXATION[relax] <= STALL_THETA else 0
+            stalled = (stalled + 1 if restoring and
+                       viol_model > (1.0 - STALL_FRACTION) * viol_before else 0)
             # Only a solved QP's duals become the multipliers: those of an
             # unfinished ADMM can be far off, and through the Newton Hessian
             # of the next iteration they fed back (a worse QP, worse duals:

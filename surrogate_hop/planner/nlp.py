@@ -176,6 +176,23 @@ class HorizonNLP:
         self.jac_rows = np.array(rows, dtype=np.int64)
         self.jac_cols = np.array(cols, dtype=np.int64)
         self._take = np.array(take, dtype=np.int64)
+        # Hessian scatter: entry (a, b) of step i's element Hessian (flat
+        # index into Hel) adds to H[g_a, g_b] (flat index into H); consecutive
+        # elements share variables, so the sum is a bincount
+        src, dst = [], []
+        for i in range(self.N):
+            g = self._gidx[i]
+            for a in range(NC):
+                for b in range(NC):
+                    if g[a] >= 0 and g[b] >= 0:
+                        src.append((i * NC + a) * NC + b)
+                        dst.append(g[a] * self.n + g[b])
+        self._hess_src = np.array(src, dtype=np.int64)
+        self._hess_dst = np.array(dst, dtype=np.int64)
+        # gradient of sum E_i: entry a of step i's element gradient adds to g_a
+        ok = self._gidx >= 0
+        self._grad_src = np.flatnonzero(ok.ravel())
+        self._grad_dst = self._gidx[ok]
         self.jac_data = np.empty(self.jac_rows.size)
         self.jac_data[-self._n_term:] = 1.0
 
@@ -428,17 +445,13 @@ class HorizonNLP:
             hi = min(W[i, XC] + 1e-6, self.xu[k])
             if hi > lo:
                 Hel[i, XC, XC] += (ppval(cb, ccoef, hi, 1) - ppval(cb, ccoef, lo, 1)) / (hi - lo)
+        n = self.n
         H = self.H
-        H[:] = 0.0
-        gE = np.zeros(self.n)   # gradient of sum E_i, for the 1/dist coupling
-        for i in range(N):
-            g = self._gidx[i]
-            ok = g >= 0
-            gi = g[ok]
-            H[np.ix_(gi, gi)] += Hel[i][np.ix_(ok, ok)]
-            dEi = np.zeros(NC)
-            dEi[cols] = self.J[i, 3]
-            gE[gi] += dEi[ok]
+        H[...] = np.bincount(self._hess_dst, weights=Hel.ravel()[self._hess_src],
+                             minlength=n * n).reshape(n, n)
+        dE = np.zeros((N, NC))   # gradient of sum E_i, for the 1/dist coupling
+        dE[:, cols] = self.J[:, 3]
+        gE = np.bincount(self._grad_dst, weights=dE.ravel()[self._grad_src], minlength=n)
         xN = NV * (N - 1) + X
         E_sum = self.Ym[:, 3].sum()
         H[xN, :] -= gE / dist ** 2

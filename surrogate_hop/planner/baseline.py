@@ -101,12 +101,15 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
                 "exact_evaluations_planning": 0, "exact_evaluations_check": 0}
     e0 = model.exact_evaluations
 
-    def solve(z, W_start, boxes, clear, max_iter):
-        """Solve the last len(W_start) steps of a plan from the apex z;
-        (plan rows, SQP result, whether the result is a usable plan)."""
+    def solve(z, W_start, seq, max_iter):
+        """Solve the last len(W_start) steps of a plan, on the last safe
+        intervals of ``seq``, from the apex z; (plan rows, SQP result,
+        whether the result is a usable plan)."""
         n = W_start.shape[0]
+        rest = seq[-n:]
         nlp = HorizonNLP(n, model, limits, FINAL)
-        nlp.set_problem(z, terr, target, boxes[-n:], clear[-n:])
+        nlp.set_problem(z, terr, target, regions.foothold_boxes(terr, rest),
+                        regions.clearances(terr, rest, z[0]))
         solver = SQPSolver(nlp, max_iter=max_iter, tol_opt=1e-5, tol_feas=1e-9,
                            hessian="exact", osqp_settings=QP_SETTINGS)
         res = solver.solve(np.clip(W_start.reshape(-1), nlp.xl, nlp.xu))
@@ -117,30 +120,28 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
         return (res.x.reshape(n, NV) if usable else W_start), res, usable
 
     t0 = time.perf_counter()
-    best = None   # (cost, horizon, plan rows, boxes, clearances)
+    best = None   # (cost, horizon, plan rows, safe-interval sequence)
     for rh in arrived:
         N = len(rh.steps)
         w0 = initial_guess(rh.steps, terr)
         seq = regions.sequence_of(terr, w0.reshape(N, NV)[:, XC], tol=chk.FOOTHOLD_TOLERANCE)
         if seq is None:   # a repaired foothold just outside its interval
             continue
-        boxes = regions.foothold_boxes(terr, seq)
-        clear = regions.clearances(terr, seq, z0[0])
-        W, res, usable = solve(z0, w0.reshape(N, NV), boxes, clear, BASELINE_MAX_ITER)
+        W, res, usable = solve(z0, w0.reshape(N, NV), seq, BASELINE_MAX_ITER)
         if usable and (best is None or res.f < best[0]):
-            best = (float(res.f), rh.horizon, W, boxes, clear)
+            best = (float(res.f), rh.horizon, W, seq)
     if best is None:
         raise SurrogateHopError(
             f"no full-horizon plan: the whole-terrain NLP found no feasible plan from the "
             f"{len(arrived)} receding run(s) that arrived")
-    counters["plan_cost"], counters["start_horizon"], W, boxes, clear = best
+    counters["plan_cost"], counters["start_horizon"], W, seq = best
     solve_time = time.perf_counter() - t0
     N = W.shape[0]
     steps, status, z = [], "ok", z0.copy()
     for i in range(N):
         if i:
             t0 = time.perf_counter()
-            W, _, usable = solve(z, W[1:], boxes, clear, BASELINE_RESOLVE_MAX_ITER)
+            W, _, usable = solve(z, W[1:], seq, BASELINE_RESOLVE_MAX_ITER)
             counters["infeasible_plans"] += not usable
             solve_time = time.perf_counter() - t0
         u = W[0, THETA:PT + 1]

@@ -28,7 +28,8 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
                 exceeds that block's top by CLEARANCE (the paper's edge
                 margins alone let the foot strike a stair edge). Only for a
                 step whose fall can begin before x_L: not when the previous
-                foothold (the apex, for the first step) is already past it.
+                foothold (the apex, for the first step) is already past it
+                (``regions.clearances`` gives such a step H = -inf).
                 Clipping the distance at 0 keeps the row C^1 and, for a foot
                 that starts past x_L, asks its apex height to clear the top:
                 conservative, as the exact map only walks the foot forward;
@@ -233,7 +234,9 @@ class HorizonNLP:
             sequence); unbounded when None.
         clearance : ndarray (N, 2), optional
             Per step (x_L, H): the landing block's left end and the highest
-            top the foot must clear before it (H = -inf: nothing to clear).
+            top the foot must clear before it (H = -inf: nothing to clear);
+            a row binds wherever H is finite. Which tops a step's fall can
+            pass over is the caller's to decide (``regions.clearances``).
         """
         self.z0[:] = z0
         hb, hcoef = view.smooth_height_pp
@@ -254,18 +257,7 @@ class HorizonNLP:
             self.clear_x[:], self.clear_h[:] = 0.0, -np.inf
         else:
             self.clear_x[:], self.clear_h[:] = clearance[:, 0], clearance[:, 1]
-        # The foot falls from x_i + sin(theta_i) forward (as in the exact
-        # map's touchdown search), so only a step whose fall can begin
-        # before the landing block's left end can strike the higher top: not
-        # one whose previous foothold (or, for the first step, whose apex)
-        # already lies on or past that end.
         active = np.isfinite(self.clear_h)
-        behind = np.empty(self.N)
-        behind[0] = self.z0[0]
-        if self.N > 1:
-            behind[1:] = (-np.inf if foothold_bounds is None
-                          else np.asarray(foothold_bounds)[:-1, 1])
-        active &= behind < self.clear_x
         rows = NR * np.arange(self.N) + R_CLR
         self.cl[rows] = np.where(active, 0.0, -np.inf)
         self.cu[rows] = np.inf

@@ -143,7 +143,12 @@ def clearances(view, seq, x0):
     The fall of step i starts past its apex, which lies past the previous
     foothold (for the first step, at x0); so only blocks whose right end
     lies beyond the previous foothold's interval (beyond x0), and within
-    CLEARANCE_REACH of x_L, count.
+    CLEARANCE_REACH of x_L, count. A step from a foothold on the landing
+    block itself, or a first step from an apex already past x_L, has
+    nothing to clear: the foot falls from x + sin(theta) forward (as in the
+    exact map's touchdown search) and never passes over the edge behind it.
+    The NLP binds every row given a finite H, so this is the one place
+    where that is decided.
     """
     safe = view.safe_intervals()[list(seq)]
     tops = block_tops_of(view, safe)

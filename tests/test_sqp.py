@@ -157,6 +157,20 @@ def test_hs071_known_optimum_and_slsqp():
     assert res.iterations <= 20
 
 
+def test_qps_cut_short_by_adaptive_rho_are_finished_with_rho_fixed(monkeypatch):
+    # One adaptive-rho ADMM iteration per QP, then the fixed-rho instance:
+    # the solve must still reach the known optimum, through that instance.
+    monkeypatch.setattr(sqp, "ADAPTIVE_RHO_ITER", 1)
+    solver = SQPSolver(hs071())
+    assert solver.qp_fixed_rho is not None
+    res = solver.solve(HS071_START)
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    assert res.iterations <= 20 and solver.fixed_rho_solves >= res.iterations - 1
+    # with adaptive rho off there is nothing to hand on
+    assert SQPSolver(hs071(), osqp_settings={"adaptive_rho": False}).qp_fixed_rho is None
+
+
 def test_rosenbrock_disc_matches_slsqp():
     problem = rosenbrock_disc()
     x0 = np.array([-1.2, 1.0])

@@ -223,6 +223,21 @@ _QP_INFEASIBLE = frozenset(int(s) for s in (
     osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
 ))
 _QP_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+_QP_MAX_ITER = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+# OSQP's adaptive rho can run away on the planner's QPs: on some, its
+# estimate climbs to 1e3-1e6 and the dual residual stalls at 1e-2 until the
+# iteration limit (10 % of the QPs, half of the QP time, on nine benchmark
+# runs). Of 26 such QPs captured from a run, adaptive rho solved 6 within
+# 4000 ADMM iterations; rho fixed at 1 solved 25, in a median of 202, but
+# fixed rho is slower on the rest (1.8x the ADMM iterations over whole
+# runs). So a QP gets ADAPTIVE_RHO_ITER iterations with adaptive rho, and
+# one that runs out of them is solved again, from the same start, by a
+# second OSQP instance with rho fixed at FIXED_RHO for the rest of
+# max_iter. On the 30 terrains of seeds 0-9: ADMM iterations -22 %, replan
+# median -13 % (500 or 2000 in place of 1000 cost 9-12 % more ADMM
+# iterations; rho 0.3 or 3 made no clear difference).
+ADAPTIVE_RHO_ITER = 1000
+FIXED_RHO = 1.0
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
 # The QP of an iteration: the ordinary one; the restoration QP, when that is
 # infeasible; the held QP, when the restoration step cannot lower the merit.
@@ -435,6 +450,12 @@ class SQPSolver:
     ----------
     qp : osqp.OSQP
         The OSQP instance, set up once; exposed for inspection only.
+    qp_fixed_rho : osqp.OSQP or None
+        The second instance, with rho fixed, for QPs on which adaptive rho
+        runs out of iterations (:data:`ADAPTIVE_RHO_ITER`); None when
+        ``max_iter`` leaves it none or adaptive rho is off.
+    fixed_rho_solves : int
+        QPs handed on to it, over the solver's life.
     P_nnz, A_nnz : int
         Fixed number of stored entries of the QP matrices ``P`` and ``A``.
     max_iter, abandon, stall_iterations
@@ -558,10 +579,20 @@ class SQPSolver:
         self.osqp_settings = settings
         self._polishing = bool(settings.get("polishing"))
         self._J_work = np.zeros((m, n))   # dense Jacobian of a restoration QP
+        self.fixed_rho_solves = 0   # QPs handed on to the fixed-rho instance
         self.qp = osqp.OSQP()
+        self.qp_fixed_rho = None
         try:
+            total = int(settings["max_iter"])
+            adaptive = min(ADAPTIVE_RHO_ITER, total) if settings.get("adaptive_rho") else total
             self.qp.setup(P, self._q, A, np.full(m + n, -1.0),
-                          np.full(m + n, 1.0), **settings)
+                          np.full(m + n, 1.0), **dict(settings, max_iter=adaptive))
+            if adaptive < total:
+                self.qp_fixed_rho = osqp.OSQP()
+                self.qp_fixed_rho.setup(P, self._q, A, np.full(m + n, -1.0),
+                                        np.full(m + n, 1.0),
+                                        **dict(settings, adaptive_rho=False, rho=FIXED_RHO,
+                                               max_iter=total - adaptive))
         except ValueError as err:
             raise SurrogateHopError(
                 f"bad osqp_settings ({err}); use osqp 1.x setting names, "
@@ -684,11 +715,8 @@ class SQPSolver:
             self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=l, u=u)
         else:
             self.qp.update(q=self._q, l=l, u=u)
-        self.qp.warm_start(x=p_ws, y=y_ws)
-        res = self.qp.solve(raise_error=False)
-        info = res.info
-        self._n_qp_iter += int(info.iter)
-        status = int(info.status_val)
+        res = self._osqp_solve(p_ws, y_ws)
+        status = int(res.info.status_val)
         if status in _QP_INFEASIBLE:
             return _QP_PRIMAL_INFEASIBLE, None, None
         if status in _QP_USABLE:
@@ -698,6 +726,31 @@ class SQPSolver:
                 self._qp_solved = status == _QP_SOLVED
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
+
+    def _osqp_solve(self, p_ws, y_ws, polish=True):
+        """Solve the QP loaded into ``self.qp`` from ``(p_ws, y_ws)``; if
+        adaptive rho runs out of iterations, solve it again with rho fixed
+        (:data:`ADAPTIVE_RHO_ITER`). ``polish=False`` skips polishing."""
+        unpolished = self._polishing and not polish
+        if unpolished:
+            self.qp.update_settings(polishing=False)
+        self.qp.warm_start(x=p_ws, y=y_ws)
+        res = self.qp.solve(raise_error=False)
+        self._n_qp_iter += int(res.info.iter)
+        if unpolished:
+            self.qp.update_settings(polishing=True)
+        if int(res.info.status_val) == _QP_MAX_ITER and self.qp_fixed_rho is not None:
+            fixed = self.qp_fixed_rho
+            fixed.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
+            if unpolished:
+                fixed.update_settings(polishing=False)
+            fixed.warm_start(x=p_ws, y=y_ws)
+            res = fixed.solve(raise_error=False)
+            self._n_qp_iter += int(res.info.iter)
+            if unpolished:
+                fixed.update_settings(polishing=True)
+            self.fixed_rho_solves += 1
+        return res
 
     def _solve_restoration_qp(self, c, jd, x, p_ws, y_ws):
         """The Gauss-Newton step of the violation (module docstring); (code, p).
@@ -729,15 +782,9 @@ class SQPSolver:
         lc[rows] = -np.inf
         uc[rows] = np.inf
         self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=l, u=u)
-        self.qp.warm_start(x=p_ws, y=y_ws)
-        if self._polishing:
-            # a restoration QP may have no active row, which makes osqp print
-            # "Polishing not needed" (osqp/osqp#785); its step needs no polish
-            self.qp.update_settings(polishing=False)
-        res = self.qp.solve(raise_error=False)
-        if self._polishing:
-            self.qp.update_settings(polishing=True)
-        self._n_qp_iter += int(res.info.iter)
+        # a restoration QP may have no active row, which makes osqp print
+        # "Polishing not needed" (osqp/osqp#785); its step needs no polish
+        res = self._osqp_solve(p_ws, y_ws, polish=False)
         self._qp_solved = False     # no multipliers of the NLP in this QP
         if int(res.info.status_val) in _QP_USABLE:
             p = np.array(res.x)

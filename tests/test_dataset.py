@@ -381,11 +381,20 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, big_reference
     assert_same_file_rows(path, big_reference)
 
 
+def _default_signals():
+    # A shell that starts a job in the background ignores SIGINT in it, and
+    # children inherit that; the CLI rightly keeps a signal its parent
+    # ignores, so the writer must start with the default handlers.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_cli_interrupt_records_finished_chunks(tmp_path, big_reference, sig):
     path = tmp_path / "stopped.h5"
     proc = subprocess.Popen(cli(path, "-n", BIG["n"], "--chunk", BIG["chunk_size"], "--quiet"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_signals)
     try:
         wait_for_chunks(path, proc)
         proc.send_signal(sig)

@@ -48,7 +48,10 @@ drop entries that happen to be zero and change the pattern).  The sizes of
 the data arrays are asserted at every update.  OSQP recomputes its Ruiz
 scaling on every matrix update, so the placeholder values used at setup do
 not matter.  The QP is warm-started from the part of the previous step not
-yet taken, ``(1 - alpha) p``, and the previous QP multipliers.
+yet taken, ``(1 - alpha) p``, and the previous QP multipliers.  A QP on
+which OSQP's adaptive rho runs out of :data:`ADAPTIVE_RHO_ITER` iterations
+is solved again from the same start by a second instance with rho fixed
+(``_osqp_solve``; the constant's comment says why).
 
 OSQP outcomes are handled as follows:
 
@@ -233,9 +236,11 @@ _QP_MAX_ITER = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 # runs). So a QP gets ADAPTIVE_RHO_ITER iterations with adaptive rho, and
 # one that runs out of them is solved again, from the same start, by a
 # second OSQP instance with rho fixed at FIXED_RHO for the rest of
-# max_iter. On the 30 terrains of seeds 0-9: ADMM iterations -22 %, replan
-# median -13 % (500 or 2000 in place of 1000 cost 9-12 % more ADMM
-# iterations; rho 0.3 or 3 made no clear difference).
+# max_iter. On the 30 terrains of seeds 0-9: ADMM iterations -20 %, replan
+# median -10 to -13 % (500 or 2000 in place of 1000 cost 9-12 % more ADMM
+# iterations; rho 0.3 or 3 made no clear difference). The QPs that neither
+# instance solves (8 % on nine runs, some of them infeasible by 4e-6, too
+# little for OSQP to certify at eps_prim_inf) still take all of max_iter.
 ADAPTIVE_RHO_ITER = 1000
 FIXED_RHO = 1.0
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2

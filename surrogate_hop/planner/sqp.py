@@ -583,7 +583,7 @@ class SQPSolver:
             settings.update(osqp_settings)
         self.osqp_settings = settings
         self._polishing = bool(settings.get("polishing"))
-        self._J_work = np.zeros((m, n))   # dense Jacobian of a restoration QP
+        self._J_dense = np.zeros((m, n))   # for the Newton Hessian and restoration QPs
         self.fixed_rho_solves = 0   # QPs handed on to the fixed-rho instance
         self.qp = osqp.OSQP()
         self.qp_fixed_rho = None
@@ -694,23 +694,31 @@ class SQPSolver:
         return True
 
     # -- QP ------------------------------------------------------------------
+    def _step_bounds(self, c, x):
+        """Fill the QP's ``l, u`` for a step from ``x``: the constraint rows'
+        linearised bounds ``c_l - c, c_u - c`` and the box ``x_l - x, x_u - x``;
+        returns the constraint rows' parts (views)."""
+        m = self.m
+        l, u = self._l, self._u
+        lc, uc = l[:m], u[:m]
+        np.subtract(self._cl, c, out=lc)
+        np.subtract(self._cu, c, out=uc)
+        np.subtract(self._xl, x, out=l[m:])
+        np.subtract(self._xu, x, out=u[m:])
+        return lc, uc
+
     def _solve_qp(self, g, c, jd, x, matrices, p_ws, y_ws, hold=False):
         """Load the QP at ``x`` into OSQP, solve it; (code, p, y).
 
         ``hold``: the violated rows' linearisations may keep their current
         violation (not grow it), so ``p = 0`` is feasible.
         """
-        m = self.m
         l, u = self._l, self._u
         if matrices:
             self._B.take(self._P_flat, out=self._Px)   # flat indices into B
             self._Ax[self._jac_pos] = jd
         np.copyto(self._q, g)
-        lc, uc = l[:m], u[:m]
-        np.subtract(self._cl, c, out=lc)
-        np.subtract(self._cu, c, out=uc)
-        np.subtract(self._xl, x, out=l[m:])
-        np.subtract(self._xu, x, out=u[m:])
+        lc, uc = self._step_bounds(c, x)
         if hold:
             np.minimum(lc, 0.0, out=lc)
             np.maximum(uc, 0.0, out=uc)
@@ -736,25 +744,23 @@ class SQPSolver:
         """Solve the QP loaded into ``self.qp`` from ``(p_ws, y_ws)``; if
         adaptive rho runs out of iterations, solve it again with rho fixed
         (:data:`ADAPTIVE_RHO_ITER`). ``polish=False`` skips polishing."""
+        res = self._run_osqp(self.qp, p_ws, y_ws, polish)
+        if int(res.info.status_val) == _QP_MAX_ITER and self.qp_fixed_rho is not None:
+            self.qp_fixed_rho.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
+            res = self._run_osqp(self.qp_fixed_rho, p_ws, y_ws, polish)
+            self.fixed_rho_solves += 1
+        return res
+
+    def _run_osqp(self, qp, p_ws, y_ws, polish):
+        """One warm-started solve of an OSQP instance, ADMM iterations counted."""
         unpolished = self._polishing and not polish
         if unpolished:
-            self.qp.update_settings(polishing=False)
-        self.qp.warm_start(x=p_ws, y=y_ws)
-        res = self.qp.solve(raise_error=False)
-        self._n_qp_iter += int(res.info.iter)
+            qp.update_settings(polishing=False)
+        qp.warm_start(x=p_ws, y=y_ws)
+        res = qp.solve(raise_error=False)
         if unpolished:
-            self.qp.update_settings(polishing=True)
-        if int(res.info.status_val) == _QP_MAX_ITER and self.qp_fixed_rho is not None:
-            fixed = self.qp_fixed_rho
-            fixed.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
-            if unpolished:
-                fixed.update_settings(polishing=False)
-            fixed.warm_start(x=p_ws, y=y_ws)
-            res = fixed.solve(raise_error=False)
-            self._n_qp_iter += int(res.info.iter)
-            if unpolished:
-                fixed.update_settings(polishing=True)
-            self.fixed_rho_solves += 1
+            qp.update_settings(polishing=True)
+        self._n_qp_iter += int(res.info.iter)
         return res
 
     def _solve_restoration_qp(self, c, jd, x, p_ws, y_ws):
@@ -764,19 +770,13 @@ class SQPSolver:
         constraints into the cost (their bounds become infinite), so only the
         values of ``P``, ``q``, ``l`` and ``u`` change.
         """
-        m = self.m
-        l, u = self._l, self._u
-        lc, uc = l[:m], u[:m]
-        np.subtract(self._cl, c, out=lc)
-        np.subtract(self._cu, c, out=uc)
-        np.subtract(self._xl, x, out=l[m:])
-        np.subtract(self._xu, x, out=u[m:])
+        lc, uc = self._step_bounds(c, x)
         above = uc < 0.0
         rows = above | (lc > 0.0) | self._eq_mask
         # residual c - b of each row in V: b the upper bound where c is
         # above it, else the lower one (equality rows: cl == cu)
         r = np.where(above, -uc, -lc)[rows]
-        Jd = self._J_work
+        Jd = self._J_dense
         Jd[self._jac_rows, self._jac_cols] = jd
         Jv = Jd[rows]
         P = Jv.T @ Jv
@@ -786,7 +786,7 @@ class SQPSolver:
         np.dot(Jv.T, r, out=self._q)
         lc[rows] = -np.inf
         uc[rows] = np.inf
-        self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=l, u=u)
+        self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
         res = self._osqp_solve(p_ws, y_ws, polish=False)
@@ -988,8 +988,6 @@ class SQPSolver:
         self._eq_mask = self._cl == self._cu
         if self.hessian_mode == "exact":
             self._eq_rows = np.flatnonzero(self._eq_mask)
-            if not hasattr(self, "_J_dense"):
-                self._J_dense = np.zeros((m, n))
         x = np.array(x0, dtype=float).reshape(-1)
         if x.size != n or not math.isfinite(float(x.dot(x))):
             raise SurrogateHopError(f"x0 must be {n} finite numbers")

@@ -5,6 +5,7 @@ the published optimum of Hock-Schittkowski 71 and scipy's SLSQP.  Budgets are
 iteration and evaluation counts, never wall-clock times.
 """
 import numpy as np
+import osqp
 import pytest
 from scipy.optimize import minimize
 
@@ -169,6 +170,31 @@ def test_qps_cut_short_by_adaptive_rho_are_finished_with_rho_fixed(monkeypatch):
     assert res.iterations <= 20 and solver.fixed_rho_solves >= res.iterations - 1
     # with adaptive rho off there is nothing to hand on
     assert SQPSolver(hs071(), osqp_settings={"adaptive_rho": False}).qp_fixed_rho is None
+
+
+def test_a_qp_neither_instance_solves_is_taken_as_inconsistent(monkeypatch):
+    # Two ADMM iterations in all, one per instance, cannot solve HS071's first
+    # QP, which is consistent: the iteration must not step on the unfinished
+    # ADMM point but take the restoration step, as for an infeasible QP.
+    monkeypatch.setattr(sqp, "ADAPTIVE_RHO_ITER", 1)
+    solver = SQPSolver(hs071(), max_iter=1, osqp_settings={"max_iter": 2})
+    events = []
+    for name, qp in (("adaptive", solver.qp), ("fixed", solver.qp_fixed_rho)):
+        def recording_solve(qp_solve=qp.solve, name=name, **kw):
+            res = qp_solve(**kw)
+            events.append((name, int(res.info.status_val)))
+            return res
+        monkeypatch.setattr(qp, "solve", recording_solve)
+    restore = solver._solve_restoration_qp
+
+    def recording_restore(*args):
+        events.append(("restoration", None))
+        return restore(*args)
+
+    monkeypatch.setattr(solver, "_solve_restoration_qp", recording_restore)
+    solver.solve(HS071_START)
+    max_iter = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+    assert events[:3] == [("adaptive", max_iter), ("fixed", max_iter), ("restoration", None)]
 
 
 def test_rosenbrock_disc_matches_slsqp():

@@ -55,10 +55,13 @@ is solved again from the same start by a second instance with rho fixed
 
 OSQP outcomes are handled as follows:
 
-* solved, solved-inaccurate, iteration or time limit: the step is used if it
-  is finite; the line search is the judge of its quality. Only a solved
-  QP's multipliers become the new estimates: after the others the previous
-  ones are kept.
+* solved, solved-inaccurate or time limit: the step is used if it is
+  finite; the line search is the judge of its quality. Only a solved QP's
+  multipliers become the new estimates: after the others the previous ones
+  are kept.
+* iteration limit, on both instances: as primal infeasible (below), except
+  for a held QP, whose step is used as above (see the comment at
+  :data:`ADAPTIVE_RHO_ITER` for why).
 * primal infeasible (the linearised constraints are inconsistent): the
   iteration takes a restoration step instead, the Gauss-Newton step of the
   violation (``_solve_restoration_qp``):
@@ -238,9 +241,18 @@ _QP_MAX_ITER = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 # second OSQP instance with rho fixed at FIXED_RHO for the rest of
 # max_iter. On the 30 terrains of seeds 0-9: ADMM iterations -20 %, replan
 # median -10 to -13 % (500 or 2000 in place of 1000 cost 9-12 % more ADMM
-# iterations; rho 0.3 or 3 made no clear difference). The QPs that neither
-# instance solves (8 % on nine runs, some of them infeasible by 4e-6, too
-# little for OSQP to certify at eps_prim_inf) still take all of max_iter.
+# iterations; rho 0.3 or 3 made no clear difference).
+#
+# The QPs that neither instance solves (8 % on nine runs, a third of the QP
+# time) are taken as inconsistent linearisations, and the iteration takes
+# the restoration step: some of them are infeasible by 4e-6, too little for
+# OSQP to certify at eps_prim_inf, and in the others the dual residual
+# stalls while the multipliers grow, as where the constraints' gradients
+# turn dependent. Stepping on their unfinished ADMM points instead cost
+# 17 % more ADMM iterations and 16 % more time on the 30 terrains of seeds
+# 0-9, side by side, for a mean MCOT within 0.1 % (on all 150: the same 149
+# arrived, mean MCOT equal to 1e-4). Held QPs keep their unfinished steps:
+# they are what is left once restoration has failed.
 ADAPTIVE_RHO_ITER = 1000
 FIXED_RHO = 1.0
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
@@ -730,6 +742,10 @@ class SQPSolver:
             self.qp.update(q=self._q, l=l, u=u)
         res = self._osqp_solve(p_ws, y_ws)
         status = int(res.info.status_val)
+        if status == _QP_MAX_ITER and not hold:
+            # neither instance solved it: taken as inconsistent (see the
+            # comment at ADAPTIVE_RHO_ITER)
+            return _QP_PRIMAL_INFEASIBLE, None, None
         if status in _QP_INFEASIBLE:
             return _QP_PRIMAL_INFEASIBLE, None, None
         if status in _QP_USABLE:

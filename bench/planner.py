@@ -5,7 +5,8 @@ exact-map planner, on the same terrains in one run.
     python bench/planner.py --seeds $(seq 0 49) --planners surrogate --json runs.json
 
 Prints one row per run and a summary per planner (success, MCOT, replan
-time median / p99, exact checks that needed repair), as markdown; --json
+time median / p99, exact checks that needed repair, SQP and ADMM iterations
+per replan), as markdown; --json
 also writes every run's numbers (after each run, so an interrupted
 benchmark keeps what it measured).
 """
@@ -36,7 +37,8 @@ def main():
     print()
     print("| terrain | seed | planner | arrived | steps | MCOT | replan median | replan p99 | repairs | infeasible plans | wall |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    summary = {p: {"ok": 0, "n": 0, "times": [], "mcot": []} for p in args.planners}
+    summary = {p: {"ok": 0, "n": 0, "times": [], "mcot": [], "sqp": 0, "admm": 0}
+               for p in args.planners}
     for kind in args.kinds:
         for seed in args.seeds:
             terr = Terrain.generate(kind, seed=seed)
@@ -49,6 +51,8 @@ def main():
                 s["n"] += 1
                 s["ok"] += res.success
                 s["times"] += list(times)
+                s["sqp"] += res.counters["sqp_iterations"]
+                s["admm"] += res.counters["admm_iterations"]
                 if res.success:
                     s["mcot"].append(res.mcot)
                 records.append({"kind": kind, "seed": seed, "planner": name,
@@ -64,13 +68,17 @@ def main():
                       f"{1e3 * np.percentile(times, 99):.1f} ms | {res.counters['repairs']} | "
                       f"{res.counters['infeasible_plans']} | {wall:.1f} s |", flush=True)
     print()
-    print("| planner | arrived | mean MCOT (arrived) | replan median | replan p99 |")
-    print("| --- | --- | --- | --- | --- |")
+    # the iteration counts are deterministic: unlike the times, they compare
+    # across runs and machines
+    print("| planner | arrived | mean MCOT (arrived) | replan median | replan p99 | "
+          "SQP iterations / replan | ADMM iterations / replan |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, s in summary.items():
         t = np.array(s["times"])
         print(f"| {name} | {s['ok']}/{s['n']} | "
               f"{np.mean(s['mcot']) if s['mcot'] else float('nan'):.4f} | "
-              f"{1e3 * np.median(t):.1f} ms | {1e3 * np.percentile(t, 99):.1f} ms |")
+              f"{1e3 * np.median(t):.1f} ms | {1e3 * np.percentile(t, 99):.1f} ms | "
+              f"{s['sqp'] / t.size:.1f} | {s['admm'] / t.size:,.0f} |")
 
 
 if __name__ == "__main__":

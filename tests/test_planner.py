@@ -181,6 +181,11 @@ def test_flat_run_with_exact_planner(model):
     # energy bookkeeping: the record's energy is the sum of the steps'
     assert rec["energy"] == pytest.approx(sum(s["energy"] for s in rec["steps"]))
     assert rec["mcot"] == pytest.approx(rec["energy"] / rec["distance"])
+    # work counters: every SQP iteration solves a QP of one ADMM iteration
+    # or more, and every executed step comes from a replan that solved a start
+    c = rec["counters"]
+    assert c["admm_iterations"] >= c["sqp_iterations"] > 0
+    assert c["solves"] >= len(rec["steps"])
 
 
 def test_planner_reads_only_its_preview(model):

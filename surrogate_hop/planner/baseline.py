@@ -35,7 +35,7 @@ from . import check as chk
 from . import regions
 from .horizon import ARRIVAL_MARGIN, FEASIBLE_TOL, HorizonPlanner, QP_SETTINGS
 from .nlp import FINAL, NV, PB, PT, THETA, V, X, XC, Y, HorizonNLP, Limits
-from .receding import RunResult, make_model, run, step_record
+from .receding import RunResult, make_model, new_counters, run, step_record
 from .sqp import SQPSolver
 
 BASELINE_MAX_ITER = 200
@@ -96,9 +96,7 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
     z0 = np.array([start["x"], start["xd"], start["y"] + ground])
     target = dict(HorizonPlanner._band(goal), x=terr.length + ARRIVAL_MARGIN,
                   xd=goal[0], y=goal[1])
-    counters = {"solves": 0, "sqp_iterations": 0, "repairs": 0, "fallbacks": 0,
-                "infeasible_plans": 0,
-                "exact_evaluations_planning": 0, "exact_evaluations_check": 0}
+    counters = new_counters()
     e0 = model.exact_evaluations
 
     def solve(z, W_start, seq, max_iter):
@@ -115,6 +113,7 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
         res = solver.solve(np.clip(W_start.reshape(-1), nlp.xl, nlp.xu))
         counters["solves"] += 1
         counters["sqp_iterations"] += res.iterations
+        counters["admm_iterations"] += res.qp_iterations
         usable = res.max_violation <= FEASIBLE_TOL and np.isfinite(res.f)
         # a solve that ended infeasible is no plan: keep its start
         return (res.x.reshape(n, NV) if usable else W_start), res, usable

@@ -85,6 +85,7 @@ class Plan:
     candidates: list
     solves: int = 0
     iterations: int = 0
+    qp_iterations: int = 0   # OSQP (ADMM) iterations over all starts
     time_s: float = 0.0
     tried: list = field(default_factory=list)
     fallback: bool = False   # candidates are near misses, not feasible plans
@@ -242,6 +243,7 @@ class HorizonPlanner:
                 res = solver.solve(w_start)
                 plan.solves += 1
                 plan.iterations += res.iterations
+                plan.qp_iterations += res.qp_iterations
                 cand = Candidate(N, terminal, seq, res.x.copy(), float(res.f), res.status,
                                  res.iterations, float(res.max_violation), warm)
                 plan.tried.append(cand)

@@ -80,6 +80,16 @@ def _stats(a):
             "max": float(a.max()), "total": float(a.sum())}
 
 
+def new_counters():
+    """A run's work counters, all zero: SQP solves (starts), SQP and OSQP
+    (ADMM) iterations, exact checks that needed a repair, steps taken from a
+    candidate other than the cheapest, replans with no feasible plan, and
+    exact-map steps spent planning and checking."""
+    return {"solves": 0, "sqp_iterations": 0, "admm_iterations": 0, "repairs": 0,
+            "fallbacks": 0, "infeasible_plans": 0,
+            "exact_evaluations_planning": 0, "exact_evaluations_check": 0}
+
+
 def make_model(planner, surrogate=None, beta=exact.BETA):
     """The step model for a planner name: 'surrogate' or 'exact'."""
     from .. import surrogate as surrogate_mod
@@ -153,9 +163,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     z = np.array([start["x"], start["xd"], start["y"] + ground])
     hp = HorizonPlanner(model, limits, horizon)
     steps, status = [], "max_steps"
-    counters = {"solves": 0, "sqp_iterations": 0, "repairs": 0, "fallbacks": 0,
-                "infeasible_plans": 0,
-                "exact_evaluations_planning": 0, "exact_evaluations_check": 0}
+    counters = new_counters()
     for _ in range(max_steps):
         if z[0] >= terr.length:
             status = "ok"
@@ -166,6 +174,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         counters["exact_evaluations_planning"] += model.exact_evaluations - e0
         counters["solves"] += plan.solves
         counters["sqp_iterations"] += plan.iterations
+        counters["admm_iterations"] += plan.qp_iterations
         if not plan.candidates:
             status = "no_plan"
             break

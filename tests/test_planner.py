@@ -11,7 +11,8 @@ from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
                                            TERMINAL_REACH, TERMINAL_SPEED_BAND,
                                            HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
-from surrogate_hop.planner.nlp import FINAL, NR, R_CLR, RECEDING, XC, HorizonNLP, Limits
+from surrogate_hop.planner.nlp import (FINAL, NR, R_CLR, RECEDING, THETA, X, XC, HorizonNLP,
+                                        Limits)
 from surrogate_hop.planner.receding import make_model, run
 from surrogate_hop.planner.sqp import SQPSolver
 from surrogate_hop.terrain import EDGE_MARGIN, Terrain
@@ -27,13 +28,14 @@ def model():
 STAIR_DOWN = Terrain([[0.0, 1.5, 0.3], [1.5, 6.0, 0.0]])
 
 
-def nlp_at(model, terminal, N=3, terr=None, z0=(0.0, 1.1, 1.2)):
+def nlp_at(model, terminal, N=3, terr=None, z0=(0.0, 1.1, 1.2), seq=None):
     terr = terr or Terrain.stairs(0)
     z0 = np.array(z0)
     view = terr.crop(0.0, 4.0)
     v_range = (model.domain_low[1], model.domain_high[1])
-    seqs = regions.sequences(z0, view, N, 4.0, LIM, v_range)
-    seq, r = seqs[-1]
+    seqs = dict(regions.sequences(z0, view, N, 4.0, LIM, v_range))
+    seq = seq or max(seqs)
+    r = seqs[seq]
     nlp = HorizonNLP(N, model, LIM, terminal=terminal)
     target = {"x": 4.0, "xd": 1.1, "y": 1.2, "xd_band": (0.8, 1.4), "y_rel_min": 1.0}
     nlp.set_problem(z0, view, target, regions.foothold_boxes(view, seq),
@@ -42,12 +44,24 @@ def nlp_at(model, terminal, N=3, terr=None, z0=(0.0, 1.1, 1.2)):
     return nlp, w
 
 
-@pytest.mark.parametrize("terminal,stair_down", [(RECEDING, False), (FINAL, False),
-                                                 (RECEDING, True)])
-def test_nlp_derivatives_match_finite_differences(model, terminal, stair_down):
+def clipped_clearance(nlp, w):
+    """Steps whose clearance row binds with the foot starting past the
+    landing block's edge (the row's distance clipped at 0)."""
+    W = w.reshape(nlp.N, -1)
+    x_prev = np.concatenate([[nlp.z0[0]], W[:-1, X]])
+    return np.isfinite(nlp.clear_h) & (nlp.clear_x - x_prev - np.sin(W[:, THETA]) <= 0.0)
+
+
+@pytest.mark.parametrize("terminal,stair_down,seq", [(RECEDING, False, None), (FINAL, False, None),
+                                                     (RECEDING, True, None),
+                                                     (RECEDING, True, (0, 1, 1))])
+def test_nlp_derivatives_match_finite_differences(model, terminal, stair_down, seq):
     if stair_down:   # a stair down ahead: the clearance rows are active
-        nlp, w = nlp_at(model, terminal, terr=STAIR_DOWN, z0=(0.0, 1.1, 1.5))
+        nlp, w = nlp_at(model, terminal, terr=STAIR_DOWN, z0=(0.0, 1.1, 1.5), seq=seq)
         assert np.isfinite(nlp.clear_h).any()
+        # (0, 1, 1): the second step falls from an apex past the edge, where
+        # only the clearance row's -cos(theta) term curves
+        assert clipped_clearance(nlp, w).any() == (seq is not None)
     else:
         nlp, w = nlp_at(model, terminal)
     f, g, c, jd = nlp.evaluate(w)

@@ -425,7 +425,8 @@ class HorizonNLP:
         q[:, 2, 2] = (ct * ct + a * st) / xd0 ** 2
         qc = [C_X0, C_XD0, THETA]
         Hel[:, np.array(qc)[:, None], np.array(qc)[None, :]] -= wc[:, None, None] * q
-        Hel[:, THETA, THETA] += wc * ct
+        # the -cos(theta) term curves whether or not a is clipped
+        Hel[:, THETA, THETA] += yr[:, R_CLR] * self._clear_active * ct
         # terrain cost curvature, by a difference of C' inside the foothold's
         # bounds: C is C^1 only, and at a bound on a safe interval's edge (a
         # common optimum) a central difference would pick up the ramp's

@@ -55,7 +55,7 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
 
 Cost: sum_i E_i / (x_N - x_0) + sum_i C(x_ci) (energy per distance plus the
 smooth terrain cost; h and C are the terrain's smoothed height and cost as
-piecewise cubics, evaluated by a numba kernel).
+piecewise cubics).
 
 Second derivatives (for the SQP's Newton mode) are assembled per step from
 the model's Hessians in S (which is linear in w), the closed-form curvature
@@ -63,6 +63,14 @@ of the foothold and touchdown rows, and C'' by a difference of C' taken inside
 the foothold's bounds (C is only C^1 at a safe interval's edge). Terms in
 h'' are left out: h is exactly flat on every block top, where footholds are
 confined, and bends only inside the edge margins.
+
+The rows, their Jacobian, the cost's gradient and the Hessian are assembled
+by numba kernels, one loop over the steps each (``_rows_kernel``,
+``_hessian_kernel``); the step model is called between them, so the same
+kernels serve the surrogate and the exact map. At these sizes (N <= 5) the
+numpy form of the same sums cost more in per-call dispatch than in
+arithmetic: at N = 3 with the surrogate, an evaluation took 67 us and a
+Hessian 111 us in numpy, 6 us and 21 us as kernels.
 """
 import numpy as np
 from numba import njit
@@ -88,12 +96,186 @@ CLEARANCE = 0.02   # the foot passes this far above a higher block before the fo
 
 
 @njit(cache=True)
-def _terrain_at(hb, hc, cb, cc, xc, h, dh, cost, dcost):
-    for i in range(xc.shape[0]):
-        h[i] = ppval(hb, hc, xc[i], 0)
-        dh[i] = ppval(hb, hc, xc[i], 1)
-        cost[i] = ppval(cb, cc, xc[i], 0)
-        dcost[i] = ppval(cb, cc, xc[i], 1)
+def _inputs_kernel(z0, W, S):
+    """Step model inputs S_i = (xd_i, v_i, theta_i, Pb_i, Pt_i); xd_i is the
+    speed of the apex before step i (z_0's for the first)."""
+    for i in range(W.shape[0]):
+        S[i, 0] = z0[1] if i == 0 else W[i - 1, XD]
+        S[i, 1] = W[i, V]
+        S[i, 2] = W[i, THETA]
+        S[i, 3] = W[i, PB]
+        S[i, 4] = W[i, PT]
+
+
+@njit(cache=True)
+def _rows_kernel(z0, W, Ym, J, G, JG, hb, hc, cb, cc, clear_x, clear_h, final,
+                 c, B, take, jac_data, grad):
+    """Constraint rows c, their Jacobian values and the cost's value and
+    gradient at W, from the step model's outputs Ym, J, G, JG in S (module
+    docstring; the row and column layout of B is R_* by local column)."""
+    N = W.shape[0]
+    B[:] = 0.0
+    grad[:] = 0.0
+    dist = W[N - 1, X] - z0[0]
+    E_sum = 0.0
+    cost_sum = 0.0
+    for i in range(N):
+        E_sum += Ym[i, 3]
+    for i in range(N):
+        if i == 0:
+            x_p, xd_p, y_p = z0[0], z0[1], z0[2]
+        else:
+            x_p, xd_p, y_p = W[i - 1, X], W[i - 1, XD], W[i - 1, Y]
+        th, xc, v = W[i, THETA], W[i, XC], W[i, V]
+        st, ct = np.sin(th), np.cos(th)
+        h, dh = ppval(hb, hc, xc, 0), ppval(hb, hc, xc, 1)
+        ha, dha = ppval(hb, hc, W[i, X], 0), ppval(hb, hc, W[i, X], 1)
+        cost_sum += ppval(cb, cc, xc, 0)
+        r = NR * i
+        c[r + R_DX] = W[i, X] - x_p - Ym[i, 0]
+        c[r + R_XD] = W[i, XD] - Ym[i, 1]
+        c[r + R_Y] = W[i, Y] - h - Ym[i, 2]
+        c[r + R_FOOT] = xc - x_p - xd_p * v - st
+        c[r + R_LEN] = W[i, X] - x_p
+        c[r + R_TD] = y_p - h - ct - 0.5 * v * v
+        c[r + R_APEX] = W[i, Y] - ha
+        for k in range(N_MARGINS):
+            c[r + R_G0 + k] = G[i, k]
+        Bi = B[i]
+        for s in range(5):
+            col = S_COLUMNS[s]
+            Bi[R_DX, col] = -J[i, 0, s]
+            Bi[R_XD, col] = -J[i, 1, s]
+            Bi[R_Y, col] = -J[i, 2, s]
+            for k in range(N_MARGINS):
+                Bi[R_G0 + k, col] = JG[i, k, s]
+        Bi[R_DX, X] = 1.0
+        Bi[R_DX, C_X0] = -1.0
+        Bi[R_XD, XD] = 1.0
+        Bi[R_Y, Y] = 1.0
+        Bi[R_Y, XC] = -dh
+        Bi[R_FOOT, XC] = 1.0
+        Bi[R_FOOT, C_X0] = -1.0
+        Bi[R_FOOT, C_XD0] = -v
+        Bi[R_FOOT, V] = -xd_p
+        Bi[R_FOOT, THETA] = -ct
+        Bi[R_LEN, X] = 1.0
+        Bi[R_LEN, C_X0] = -1.0
+        Bi[R_TD, C_Y0] = 1.0
+        Bi[R_TD, XC] = -dh
+        Bi[R_TD, THETA] = st
+        Bi[R_TD, V] = -v
+        Bi[R_APEX, Y] = 1.0
+        Bi[R_APEX, X] = -dha
+        if np.isfinite(clear_h[i]):
+            # time for the foot to reach the landing block; 0 when the foot
+            # starts past its edge, which it then crossed on the way up
+            ratio = max(clear_x[i] - x_p - st, 0.0) / xd_p
+            c[r + R_CLR] = y_p - ct - 0.5 * ratio * ratio - clear_h[i] - CLEARANCE
+            Bi[R_CLR, C_Y0] = 1.0
+            Bi[R_CLR, C_X0] = ratio / xd_p
+            Bi[R_CLR, C_XD0] = ratio * ratio / xd_p
+            Bi[R_CLR, THETA] = st + ratio * ct / xd_p
+        else:
+            c[r + R_CLR] = 0.0
+        # cost: energy per distance + terrain cost
+        g = NV * i
+        grad[g + V] += J[i, 3, 1] / dist
+        grad[g + THETA] += J[i, 3, 2] / dist
+        grad[g + PB] += J[i, 3, 3] / dist
+        grad[g + PT] += J[i, 3, 4] / dist
+        grad[g + XC] += ppval(cb, cc, xc, 1)
+        if i > 0:   # xd_i feeds S_i: it is step i-1's variable
+            grad[g - NV + XD] += J[i, 3, 0] / dist
+    grad[NV * (N - 1) + X] -= E_sum / (dist * dist)
+    t = NR * N
+    c[t] = W[N - 1, X]
+    if final:
+        c[t + 1] = W[N - 1, XD]
+        c[t + 2] = W[N - 1, Y]
+    Bf = B.reshape(-1)
+    for k in range(take.shape[0]):
+        jac_data[k] = Bf[take[k]]
+    return E_sum / dist + cost_sum
+
+
+@njit(cache=True)
+def _hessian_kernel(z0, W, S, HY, HG, yc, JE, E_sum, clear_x, clear_h, cb, cc,
+                    xc_lo, xc_hi, gidx, Hel, H):
+    """The Lagrangian Hessian f + yc' c (module docstring) into H, from the
+    step model's second derivatives HY, HG in S and the energy's gradient JE
+    in S; Hel is an (NC, NC) work array."""
+    N = W.shape[0]
+    H[:] = 0.0
+    dist = W[N - 1, X] - z0[0]
+    xN = NV * (N - 1) + X
+    for i in range(N):
+        r = NR * i
+        th = W[i, THETA]
+        st, ct = np.sin(th), np.cos(th)
+        Hel[:] = 0.0
+        # weighted model Hessians in S
+        for a in range(5):
+            for b in range(5):
+                m = (-yc[r + R_DX] * HY[i, 0, a, b] - yc[r + R_XD] * HY[i, 1, a, b]
+                     - yc[r + R_Y] * HY[i, 2, a, b] + HY[i, 3, a, b] / dist)
+                for k in range(N_MARGINS):
+                    m += yc[r + R_G0 + k] * HG[i, k, a, b]
+                Hel[S_COLUMNS[a], S_COLUMNS[b]] = m
+        # foothold row: -xd_i v_i - sin(theta); touchdown row: -cos(theta) - v^2/2
+        y_foot, y_td = yc[r + R_FOOT], yc[r + R_TD]
+        Hel[C_XD0, V] -= y_foot
+        Hel[V, C_XD0] -= y_foot
+        Hel[THETA, THETA] += y_foot * st + y_td * ct
+        Hel[V, V] -= y_td
+        # clearance row: y - cos(theta) - a^2 / (2 xd^2), a = x_L - x - sin(theta);
+        # no a^2 term once a is clipped at 0
+        x_p = z0[0] if i == 0 else W[i - 1, X]
+        a = clear_x[i] - x_p - st
+        if np.isfinite(clear_h[i]) and a > 0.0:
+            wc = yc[r + R_CLR]
+            xd0 = S[i, 0]
+            q00 = 1.0 / xd0 ** 2
+            q01 = 2.0 * a / xd0 ** 3
+            q02 = ct / xd0 ** 2
+            q11 = 3.0 * a * a / xd0 ** 4
+            q12 = 2.0 * a * ct / xd0 ** 3
+            q22 = (ct * ct + a * st) / xd0 ** 2
+            Hel[C_X0, C_X0] -= wc * q00
+            Hel[C_X0, C_XD0] -= wc * q01
+            Hel[C_XD0, C_X0] -= wc * q01
+            Hel[C_X0, THETA] -= wc * q02
+            Hel[THETA, C_X0] -= wc * q02
+            Hel[C_XD0, C_XD0] -= wc * q11
+            Hel[C_XD0, THETA] -= wc * q12
+            Hel[THETA, C_XD0] -= wc * q12
+            Hel[THETA, THETA] += wc * (ct - q22)
+        elif np.isfinite(clear_h[i]):
+            Hel[THETA, THETA] += yc[r + R_CLR] * ct
+        # terrain cost curvature, by a difference of C' inside the foothold's
+        # bounds: C is C^1 only, and at a bound on a safe interval's edge (a
+        # common optimum) a central difference would pick up the ramp's
+        # curvature outside it, a spurious 1e4 that no feasible point sees
+        lo = max(W[i, XC] - 1e-6, xc_lo[i])
+        hi = min(W[i, XC] + 1e-6, xc_hi[i])
+        if hi > lo:
+            Hel[XC, XC] += (ppval(cb, cc, hi, 1) - ppval(cb, cc, lo, 1)) / (hi - lo)
+        for a in range(NC):
+            ga = gidx[i, a]
+            if ga < 0:
+                continue
+            for b in range(NC):
+                gb = gidx[i, b]
+                if gb >= 0:
+                    H[ga, gb] += Hel[a, b]
+        # the 1/dist coupling of sum E_i with x_N
+        for s in range(5):
+            gs = gidx[i, S_COLUMNS[s]]
+            if gs >= 0:
+                d = JE[i, s] / (dist * dist)
+                H[xN, gs] -= d
+                H[gs, xN] -= d
+    H[xN, xN] += 2.0 * E_sum / dist ** 3
 
 
 class Limits:
@@ -146,10 +328,8 @@ class HorizonNLP:
         self.J = np.empty((N, 4, 5))
         self.G = np.empty((N, N_MARGINS))
         self.JG = np.empty((N, N_MARGINS, 5))
-        self.h, self.dh = np.empty(N), np.empty(N)
-        self.h_apex, self.dh_apex = np.empty(N), np.empty(N)
-        self.cost, self.dcost = np.empty(N), np.empty(N)
         self.block = np.zeros((N, NR, NC))
+        self._hel = np.zeros((NC, NC))
         self.c = np.empty(self.m)
         self.grad = np.empty(self.n)
         self.H = np.zeros((self.n, self.n))
@@ -177,23 +357,6 @@ class HorizonNLP:
         self.jac_rows = np.array(rows, dtype=np.int64)
         self.jac_cols = np.array(cols, dtype=np.int64)
         self._take = np.array(take, dtype=np.int64)
-        # Hessian scatter: entry (a, b) of step i's element Hessian (flat
-        # index into Hel) adds to H[g_a, g_b] (flat index into H); consecutive
-        # elements share variables, so the sum is a bincount
-        src, dst = [], []
-        for i in range(self.N):
-            g = self._gidx[i]
-            for a in range(NC):
-                for b in range(NC):
-                    if g[a] >= 0 and g[b] >= 0:
-                        src.append((i * NC + a) * NC + b)
-                        dst.append(g[a] * self.n + g[b])
-        self._hess_src = np.array(src, dtype=np.int64)
-        self._hess_dst = np.array(dst, dtype=np.int64)
-        # gradient of sum E_i: entry a of step i's element gradient adds to g_a
-        ok = self._gidx >= 0
-        self._grad_src = np.flatnonzero(ok.ravel())
-        self._grad_dst = self._gidx[ok]
         self.jac_data = np.empty(self.jac_rows.size)
         self.jac_data[-self._n_term:] = 1.0
 
@@ -261,7 +424,6 @@ class HorizonNLP:
         rows = NR * np.arange(self.N) + R_CLR
         self.cl[rows] = np.where(active, 0.0, -np.inf)
         self.cu[rows] = np.inf
-        self._clear_active = active
         # every planned apex stays in the band around the goal speed and above
         # the floor of apex heights (the final one is pinned in a final plan)
         lo, hi = target.get("xd_band", (-np.inf, np.inf))
@@ -284,170 +446,26 @@ class HorizonNLP:
         self.cu[rows] = np.inf
 
     # -- evaluation ----------------------------------------------------------------
-    def _previous_apexes(self, W):
-        prev = np.empty((self.N, 3))
-        prev[0] = self.z0
-        prev[1:] = W[:-1, X:Y + 1]
-        return prev
-
     def evaluate(self, w):
         self.evaluations += 1
-        N = self.N
-        W = w.reshape(N, NV)
-        theta, xc, v = W[:, THETA], W[:, XC], W[:, V]
-        prev = self._previous_apexes(W)
-        x_prev, xd_prev, y_prev = prev[:, 0], prev[:, 1], prev[:, 2]
+        W = w.reshape(self.N, NV)
+        _inputs_kernel(self.z0, W, self.S)
+        self.model.evaluate_into(self.S, self.Ym, self.J, self.G, self.JG)
         hb, hcoef, cb, ccoef = self._pp
-        h, dh, cost, dcost = self.h, self.dh, self.cost, self.dcost
-        _terrain_at(hb, hcoef, cb, ccoef, np.ascontiguousarray(xc), h, dh, cost, dcost)
-
-        S = self.S
-        S[:, 0] = xd_prev
-        S[:, 1] = v
-        S[:, 2] = theta
-        S[:, 3] = W[:, PB]
-        S[:, 4] = W[:, PT]
-        Ym, J, G, JG = self.Ym, self.J, self.G, self.JG
-        self.model.evaluate_into(S, Ym, J, G, JG)
-
-        st, ct = np.sin(theta), np.cos(theta)
-        c = self.c
-        cs = c[:self.m_steps].reshape(N, NR)
-        cs[:, R_DX] = W[:, X] - x_prev - Ym[:, 0]
-        cs[:, R_XD] = W[:, XD] - Ym[:, 1]
-        cs[:, R_Y] = W[:, Y] - h - Ym[:, 2]
-        cs[:, R_FOOT] = xc - x_prev - xd_prev * v - st
-        cs[:, R_LEN] = W[:, X] - x_prev
-        cs[:, R_TD] = y_prev - h - ct - 0.5 * v * v
-        act = self._clear_active
-        # time for the foot to reach the landing block; 0 when the foot
-        # starts past its edge, which it then crossed on the way up
-        a = np.maximum(self.clear_x - x_prev - st, 0.0)
-        ratio = a / xd_prev
-        cs[:, R_CLR] = np.where(act, y_prev - ct - 0.5 * ratio * ratio
-                                - np.where(act, self.clear_h, 0.0) - CLEARANCE, 0.0)
-        ha = self.h_apex
-        dha = self.dh_apex
-        for i in range(N):
-            ha[i] = ppval(hb, hcoef, W[i, X], 0)
-            dha[i] = ppval(hb, hcoef, W[i, X], 1)
-        cs[:, R_APEX] = W[:, Y] - ha
-        cs[:, R_G0:R_G0 + N_MARGINS] = G
-        xN = W[-1, X]
-        c[self.m_steps] = xN
-        if self.terminal == FINAL:
-            c[self.m_steps + 1] = W[-1, XD]
-            c[self.m_steps + 2] = W[-1, Y]
-
-        B = self.block
-        B[:] = 0.0
-        cols = list(S_COLUMNS)
-        for r, k in ((R_DX, 0), (R_XD, 1), (R_Y, 2)):
-            B[:, r, cols] = -J[:, k, :]
-        B[:, R_DX, X] = 1.0
-        B[:, R_DX, C_X0] = -1.0
-        B[:, R_XD, XD] = 1.0
-        B[:, R_Y, Y] = 1.0
-        B[:, R_Y, XC] = -dh
-        B[:, R_FOOT, XC] = 1.0
-        B[:, R_FOOT, C_X0] = -1.0
-        B[:, R_FOOT, C_XD0] = -v
-        B[:, R_FOOT, V] = -xd_prev
-        B[:, R_FOOT, THETA] = -ct
-        B[:, R_LEN, X] = 1.0
-        B[:, R_LEN, C_X0] = -1.0
-        B[:, R_TD, C_Y0] = 1.0
-        B[:, R_TD, XC] = -dh
-        B[:, R_TD, THETA] = st
-        B[:, R_TD, V] = -v
-        B[:, R_APEX, Y] = 1.0
-        B[:, R_APEX, X] = -self.dh_apex
-        B[:, R_CLR, C_Y0] = act * 1.0
-        B[:, R_CLR, C_X0] = act * ratio / xd_prev
-        B[:, R_CLR, C_XD0] = act * ratio * ratio / xd_prev
-        B[:, R_CLR, THETA] = act * (st + ratio * ct / xd_prev)
-        for k in range(N_MARGINS):
-            B[:, R_G0 + k, cols] = JG[:, k, :]
-        self.jac_data[:-self._n_term] = B.reshape(-1)[self._take]
-
-        # cost: energy per distance + terrain cost
-        dist = xN - self.z0[0]
-        E_sum = Ym[:, 3].sum()
-        f = E_sum / dist + cost.sum()
-        g = self.grad
-        g[:] = 0.0
-        gW = g.reshape(N, NV)
-        dE = J[:, 3, :] / dist
-        gW[:, V] += dE[:, 1]
-        gW[:, THETA] += dE[:, 2]
-        gW[:, PB] += dE[:, 3]
-        gW[:, PT] += dE[:, 4]
-        gW[:, XC] += dcost
-        gW[:-1, XD] += dE[1:, 0]   # xd_i of step i feeds S_i: it is step i-1's variable
-        gW[-1, X] += -E_sum / dist ** 2
+        f = _rows_kernel(self.z0, W, self.Ym, self.J, self.G, self.JG, hb, hcoef, cb, ccoef,
+                         self.clear_x, self.clear_h, self.terminal == FINAL, self.c,
+                         self.block, self._take, self.jac_data, self.grad)
         self._w_evaluated = w.copy()
-        return f, g, c, self.jac_data
+        return f, self.grad, self.c, self.jac_data
 
     def hessian(self, w, y_c):
         """Dense Hessian of the Lagrangian f + y_c' c at ``w`` (module doc)."""
         if self._w_evaluated is None or not np.array_equal(w, self._w_evaluated):
             self.evaluate(w)
-        N = self.N
         HY, HG = self.model.hessians(self.S)
-        yr = np.asarray(y_c[:self.m_steps]).reshape(N, NR)
-        W = w.reshape(N, NV)
-        st, ct = np.sin(W[:, THETA]), np.cos(W[:, THETA])
-        dist = W[-1, X] - self.z0[0]
-        # weighted model Hessians in S of each step's element
-        M = (-yr[:, R_DX, None, None] * HY[:, 0] - yr[:, R_XD, None, None] * HY[:, 1]
-             - yr[:, R_Y, None, None] * HY[:, 2] + HY[:, 3] / dist)
-        for k in range(N_MARGINS):
-            M += yr[:, R_G0 + k, None, None] * HG[:, k]
-        Hel = np.zeros((N, NC, NC))
-        cols = np.array(S_COLUMNS)
-        Hel[:, cols[:, None], cols[None, :]] = M
-        # foothold row: -xd_i v_i - sin(theta); touchdown row: -cos(theta) - v^2/2
-        Hel[:, C_XD0, V] -= yr[:, R_FOOT]
-        Hel[:, V, C_XD0] -= yr[:, R_FOOT]
-        Hel[:, THETA, THETA] += yr[:, R_FOOT] * st + yr[:, R_TD] * ct
-        Hel[:, V, V] -= yr[:, R_TD]
-        # clearance row: y - cos(theta) - a^2 / (2 xd^2), a = x_L - x - sin(theta)
-        xd0 = self.S[:, 0]
-        a = self.clear_x - self._previous_apexes(W)[:, 0] - st
-        wc = yr[:, R_CLR] * self._clear_active * (a > 0.0)   # no a^2 term once clipped
-        a = np.maximum(a, 0.0)
-        q = np.zeros((N, 3, 3))   # Hessian of a^2 / (2 xd^2) in (x, xd, theta)
-        q[:, 0, 0] = 1.0 / xd0 ** 2
-        q[:, 0, 1] = q[:, 1, 0] = 2.0 * a / xd0 ** 3
-        q[:, 0, 2] = q[:, 2, 0] = ct / xd0 ** 2
-        q[:, 1, 1] = 3.0 * a * a / xd0 ** 4
-        q[:, 1, 2] = q[:, 2, 1] = 2.0 * a * ct / xd0 ** 3
-        q[:, 2, 2] = (ct * ct + a * st) / xd0 ** 2
-        qc = [C_X0, C_XD0, THETA]
-        Hel[:, np.array(qc)[:, None], np.array(qc)[None, :]] -= wc[:, None, None] * q
-        # the -cos(theta) term curves whether or not a is clipped
-        Hel[:, THETA, THETA] += yr[:, R_CLR] * self._clear_active * ct
-        # terrain cost curvature, by a difference of C' inside the foothold's
-        # bounds: C is C^1 only, and at a bound on a safe interval's edge (a
-        # common optimum) a central difference would pick up the ramp's
-        # curvature outside it, a spurious 1e4 that no feasible point sees
-        cb, ccoef = self._pp[2], self._pp[3]
-        for i in range(N):
-            k = NV * i + XC
-            lo = max(W[i, XC] - 1e-6, self.xl[k])
-            hi = min(W[i, XC] + 1e-6, self.xu[k])
-            if hi > lo:
-                Hel[i, XC, XC] += (ppval(cb, ccoef, hi, 1) - ppval(cb, ccoef, lo, 1)) / (hi - lo)
-        n = self.n
-        H = self.H
-        H[...] = np.bincount(self._hess_dst, weights=Hel.ravel()[self._hess_src],
-                             minlength=n * n).reshape(n, n)
-        dE = np.zeros((N, NC))   # gradient of sum E_i, for the 1/dist coupling
-        dE[:, cols] = self.J[:, 3]
-        gE = np.bincount(self._grad_dst, weights=dE.ravel()[self._grad_src], minlength=n)
-        xN = NV * (N - 1) + X
-        E_sum = self.Ym[:, 3].sum()
-        H[xN, :] -= gE / dist ** 2
-        H[:, xN] -= gE / dist ** 2
-        H[xN, xN] += 2.0 * E_sum / dist ** 3
-        return H
+        W = w.reshape(self.N, NV)
+        _hessian_kernel(self.z0, W, self.S, HY, HG, np.asarray(y_c, dtype=float),
+                        self.J[:, 3, :], float(self.Ym[:, 3].sum()),
+                        self.clear_x, self.clear_h, self._pp[2], self._pp[3],
+                        self.xl[XC::NV], self.xu[XC::NV], self._gidx, self._hel, self.H)
+        return self.H

@@ -144,6 +144,39 @@ def test_sampling_jacobian_matches_central_differences(shipped):
         assert_close_to_fd(A, central_difference(f, S, 1e-6))
 
 
+def second_difference(f, S, h):
+    """d^2 f / dS_j dS_k from values only (four-point stencil): (n, m, 5, 5)."""
+    n = S.shape[0]
+    out = None
+    for j in range(5):
+        for k in range(5):
+            vals = []
+            for sj, sk in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                Sx = S.copy()
+                Sx[:, j] += sj * h
+                Sx[:, k] += sk * h
+                vals.append(f(Sx))
+            d = (vals[0] - vals[1] - vals[2] + vals[3]) / (4 * h * h)
+            if out is None:
+                out = np.empty((n, d.shape[1], 5, 5))
+            out[:, :, j, k] = d
+    return out
+
+
+def test_sampling_hessians_match_second_differences_of_the_values(shipped):
+    """The planner's Newton Hessians: the kernel differences the analytic
+    Jacobian; the reference differences the values twice."""
+    S = dataset.inputs_to_sampling(domain_rows(shipped, 40, 6, near_faces=True))
+    HY, HG = shipped.sampling_hessians(S, 1e-5)
+    np.testing.assert_array_equal(HY, np.swapaxes(HY, -1, -2))
+    f_y = lambda S_: shipped.evaluate_sampling(S_)[0]
+    f_g = lambda S_: shipped.evaluate_sampling(S_)[2]
+    for H, f in ((HY, f_y), (HG, f_g)):
+        ref = second_difference(f, S, 1e-4)    # truncation ~1e-8, rounding ~1e-8
+        np.testing.assert_array_less(np.abs(H - ref), 1e-4 * (1 + np.abs(ref)))
+    assert np.abs(HY).max() > 1.0               # the map is curved: the test can fail
+
+
 def test_evaluate_paths_agree(shipped):
     """evaluate, evaluate_into, predict/jacobian, the parallel batch path and
     the sampling-coordinate path give the same numbers."""

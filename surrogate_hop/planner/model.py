@@ -42,24 +42,8 @@ class SurrogateModel:
 
     def hessians(self, Q):
         """Second derivatives in S of Y and G, (n,4,5,5) and (n,3,5,5), by
-        central differences of the analytic Jacobian (one batched call)."""
-        n = Q.shape[0]
-        h = HESSIAN_FD_STEP
-        Qs = np.repeat(Q[None], 10, axis=0)
-        for k in range(5):
-            Qs[2 * k, :, k] += h
-            Qs[2 * k + 1, :, k] -= h
-        Qs = Qs.reshape(10 * n, 5)
-        Y = np.empty((10 * n, 4)); J = np.empty((10 * n, 4, 5))
-        G = np.empty((10 * n, 3)); JG = np.empty((10 * n, 3, 5))
-        self.evaluate_into(Qs, Y, J, G, JG)
-        J = J.reshape(10, n, 4, 5)
-        JG = JG.reshape(10, n, 3, 5)
-        HY = np.empty((n, 4, 5, 5)); HG = np.empty((n, 3, 5, 5))
-        for k in range(5):
-            HY[:, :, :, k] = (J[2 * k] - J[2 * k + 1]) / (2 * h)
-            HG[:, :, :, k] = (JG[2 * k] - JG[2 * k + 1]) / (2 * h)
-        return _symmetric(HY), _symmetric(HG)
+        central differences of the analytic Jacobian (one kernel call)."""
+        return self.surrogate.sampling_hessians(Q, HESSIAN_FD_STEP)
 
 
 class ExactModel:
@@ -151,10 +135,6 @@ def to_sampling_jacobian(S, J):
     dy = J[:, :, 1].copy()
     J[:, :, 1] = dy * S[:, 1, None]
     J[:, :, 2] -= dy * np.sin(S[:, 2])[:, None]
-
-
-def _symmetric(H):
-    return 0.5 * (H + np.swapaxes(H, -1, -2))
 
 
 def _domain_arrays(domain):

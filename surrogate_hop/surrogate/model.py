@@ -338,6 +338,42 @@ def evaluate_kernel_parallel(Q, Y, J, G, JG, A, itab, geom, fpar, want_jac, samp
                         want_jac, sampling)
 
 
+@njit(cache=True)
+def sampling_hessians_kernel(S, h, A, itab, geom, fpar):
+    """Second derivatives in the sampling coordinates S of the targets and
+    margins, (n, 4, 5, 5) and (n, 3, 5, 5), by central differences of step
+    ``h`` of the analytic Jacobian (one kernel call on the 10 n shifted
+    rows), symmetrised."""
+    n = S.shape[0]
+    Qs = np.empty((10 * n, 5))
+    for k in range(5):
+        for i in range(n):
+            for j in range(5):
+                Qs[2 * k * n + i, j] = S[i, j]
+                Qs[(2 * k + 1) * n + i, j] = S[i, j]
+            Qs[2 * k * n + i, k] += h
+            Qs[(2 * k + 1) * n + i, k] -= h
+    Y = np.empty((10 * n, N_TARGET))
+    J = np.empty((10 * n, N_TARGET, 5))
+    G = np.empty((10 * n, N_MARGIN))
+    JG = np.empty((10 * n, N_MARGIN, 5))
+    evaluate_kernel(Qs, Y, J, G, JG, A, itab, geom, fpar, True, True)
+    HY = np.empty((n, N_TARGET, 5, 5))
+    HG = np.empty((n, N_MARGIN, 5, 5))
+    for i in range(n):
+        for a in range(5):
+            for b in range(5):
+                p, m = 2 * b * n + i, (2 * b + 1) * n + i
+                pt, mt = 2 * a * n + i, (2 * a + 1) * n + i
+                for t in range(N_TARGET):
+                    HY[i, t, a, b] = 0.25 * ((J[p, t, a] - J[m, t, a])
+                                             + (J[pt, t, b] - J[mt, t, b])) / h
+                for t in range(N_MARGIN):
+                    HG[i, t, a, b] = 0.25 * ((JG[p, t, a] - JG[m, t, a])
+                                             + (JG[pt, t, b] - JG[mt, t, b])) / h
+    return HY, HG
+
+
 # ---------------------------------------------------------------------------
 # Domain
 
@@ -590,6 +626,12 @@ class Surrogate:
         """:meth:`evaluate_sampling` into preallocated arrays, without any check
         (same layout rules as :meth:`evaluate_into`)."""
         evaluate_kernel(S, Y, J, G, JG, *self._kargs, True, True)
+
+    def sampling_hessians(self, S, h):
+        """Second derivatives in sampling coordinates of the targets and the
+        margins, (n, 4, 5, 5) and (n, 3, 5, 5), by central differences of
+        step ``h`` of the analytic Jacobian (no check of S)."""
+        return sampling_hessians_kernel(S, float(h), *self._kargs)
 
     def in_domain(self, Q):
         """True for each row of Q inside the sampled box (sampling coordinates)."""

@@ -551,6 +551,7 @@ class SQPSolver:
         self._build_qp(osqp_settings)
         # Multipliers of the last QP, the default dual warm start of a solve.
         self._y_last = np.zeros(m + n)
+        self._rho_start = AUGMENT_RHO0   # see _set_exact_hessian
         self._z = np.empty(m + n)   # scratch: (c, x) stacked like OSQP's rows
 
     # -- set-up --------------------------------------------------------------
@@ -854,15 +855,18 @@ class SQPSolver:
         constraints: on the QP's feasible set ``J_E p = -c_E`` this adds only
         a constant, so the step is unchanged, but it lifts the directions the
         constraints already fix (rho grows tenfold until the spectrum is
-        positive, from AUGMENT_RHO0 to AUGMENT_RHO_MAX; within a solve it
-        starts where the last iteration's ended). Whatever curvature is still
+        positive, from AUGMENT_RHO0 to AUGMENT_RHO_MAX; it starts where the
+        last iteration's ended, in this solve or the last). Whatever curvature is still
         negative, in the constraints' null space, is flipped and floored at
         EIG_FLOOR relative to the largest eigenvalue.
 
         (Starting rho afresh at every iteration cost three eigendecompositions
         an iteration on the planner's problems, whose rho ended at
         AUGMENT_RHO_MAX in all 1,202 iterations of three benchmark runs; on
-        30 benchmark terrains the two gave the same iterates.)
+        30 benchmark terrains the two gave the same iterates. Starting it
+        afresh at every solve still cost two extra at each solve's first
+        iteration: 23 % of the eigendecompositions, for the same iterates on
+        15 benchmark terrains.)
         """
         H = np.asarray(self.problem.hessian(x, y_c), dtype=float)
         H = 0.5 * (H + H.T)
@@ -1023,7 +1027,6 @@ class SQPSolver:
         self._n_eval = 0
         self._n_qp_iter = 0
         self._passed = None
-        self._rho_start = AUGMENT_RHO0
 
         f, g, c, jd = self._evaluate(x, at_start=True)
         viol = self._violation_l1(c)

@@ -500,6 +500,23 @@ def test_stalled_restoration_stops_early():
     assert full.iterations > 2 * sqp.STALL_ITERATIONS
 
 
+def test_a_multi_start_stops_where_the_merit_stops_falling():
+    """Tolerances no iterate can meet (zero) keep the convergence tests from
+    ever passing, as inaccurate QPs do on some planner starts. A standalone
+    solve goes on until its line search fails; a multi-start's solve stops
+    once the merit has stopped falling, sooner, at the same optimum."""
+    settings = dict(max_iter=60, tol_opt=0.0, tol_feas=0.0, tol_step=0.0)
+    full = SQPSolver(hs071(), **settings).solve(HS071_START)
+    assert full.status == "line_search_failed"
+    cut = SQPSolver(hs071(), stall_iterations=sqp.STALL_ITERATIONS, **settings).solve(HS071_START)
+    assert cut.status == "stalled"
+    assert cut.iterations < full.iterations
+    for res in (full, cut):
+        np.testing.assert_allclose(res.x, HS071_X, rtol=1e-7)
+        assert res.f == pytest.approx(HS071_F, rel=1e-8)
+        assert res.max_violation < 1e-9
+
+
 def test_line_search_failure_is_reported_and_counted():
     # The model is undefined away from the start point: every trial fails,
     # the solver retries with a regularised B, then gives up.

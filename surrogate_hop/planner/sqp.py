@@ -160,8 +160,11 @@ The test is applied at the start point (with ``y0``, or zeros), after each QP
 at the current point with the new QP multipliers, and after each accepted
 step at the new point.  A QP step with ``||p||_inf <= tol_step`` also ends the
 solve: ``"converged"`` if the point is feasible, ``"infeasible"`` if not
-(a stationary point of the infeasibility).  Otherwise the solve stops with
-``"max_iter"`` after ``max_iter`` SQP iterations.
+(a stationary point of the infeasibility).  With ``stall_iterations`` set,
+ordinary steps that leave the merit where it was (:data:`FLAT_MERIT`) in
+that many consecutive iterations end it as ``"stalled"``, at the point
+reached.  Otherwise the solve stops with ``"max_iter"`` after ``max_iter``
+SQP iterations.
 
 Counting
 --------
@@ -296,6 +299,17 @@ STALL_FRACTION = 0.1
 # violation finds its linearisation stationary (the held QP follows).
 RESTORATION_STATIONARY = 1e-6
 STALL_ITERATIONS = 2
+# A multi-start solve whose ordinary steps lower the l1 merit by at most
+# FLAT_MERIT (relative) in STALL_ITERATIONS consecutive iterations stops
+# with status "stalled" at the point reached: it is as good as the solve
+# gets. Without this, planner starts that had stopped moving (violation
+# ~2e-6: above tol_feas, well within the planner's usable bound) went on to
+# max_iter, each iteration's QPs running out of ADMM iterations on both OSQP
+# instances and its line search backtracking to alpha ~ 1e-10: over 1 s
+# of one replan on mixed seeds 13 and 19. On the 150 benchmark terrains: ADMM iterations
+# -18 %, the longest replan 1.17 s -> 0.51 s, 8 runs' MCOT moved (mean
+# -0.03 %).
+FLAT_MERIT = 1e-10
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
 REGULARISATION_MIN = 1e-8   # floor of that multiple, keeps P positive definite
@@ -383,7 +397,9 @@ class SQPResult:
         ``status == "converged"``.
     status : str
         ``"converged"``, ``"max_iter"``, ``"line_search_failed"``,
-        ``"qp_failed"`` or ``"infeasible"`` (see the module docstring).
+        ``"qp_failed"``, ``"infeasible"``, or, with ``abandon`` or
+        ``stall_iterations`` set, ``"abandoned"`` or ``"stalled"`` (see the
+        module docstring).
     iterations : int
         SQP iterations (QP models built).
     qp_iterations : int
@@ -454,7 +470,9 @@ class SQPSolver:
     stall_iterations : int, optional
         Stop as ``"infeasible"`` after this many consecutive restoration
         steps predicted to remove less than :data:`STALL_FRACTION` of the
-        violation (a multi-start's cut; default: never).
+        violation, and as ``"stalled"`` after this many consecutive
+        ordinary steps that lower the merit by at most :data:`FLAT_MERIT`
+        (a multi-start's cuts; default: never).
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
         iteration ``problem.hessian(x, y_c)`` returns the dense Hessian of
@@ -1037,6 +1055,7 @@ class SQPSolver:
         iterations = 0
         tol_step = self.tol_step
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
+        flat = 0      # consecutive ordinary steps that left the merit where it was
         while status is None:
             if iterations == self.max_iter:
                 status = "max_iter"
@@ -1147,6 +1166,9 @@ class SQPSolver:
             alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
             stalled = (stalled + 1 if restoring and
                        viol_model > (1.0 - STALL_FRACTION) * viol_before else 0)
+            phi_before = f + mu * viol_before
+            flat = (flat + 1 if not restoring and phi_before - (f_new + mu * viol)
+                    <= FLAT_MERIT * (1.0 + abs(phi_before)) else 0)
             # Only a solved QP's duals become the multipliers: those of an
             # unfinished ADMM can be far off, and through the Newton Hessian
             # of the next iteration they fed back (a worse QP, worse duals:
@@ -1168,6 +1190,8 @@ class SQPSolver:
                 status = "converged"
             elif self.stall_iterations is not None and stalled >= self.stall_iterations:
                 status = "infeasible"
+            elif self.stall_iterations is not None and flat >= self.stall_iterations:
+                status = "stalled"
 
         # Measures at the returned pair: those of the passing KKT test, or
         # computed afresh (the pair may predate the last QP).

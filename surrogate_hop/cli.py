@@ -34,6 +34,13 @@ def _cmd_run(args):
         name = f"{args.terrain}-{args.seed}"
     out = args.out or os.path.join("runs", name)
     os.makedirs(out, exist_ok=True)
+    # the model once, and its kernels loaded before the first apex, so that
+    # the replan times are planning times
+    model = planner.make_model(args.planner, args.surrogate)
+    if not args.quiet and not args.json:
+        print("loading the planner's kernels (compiled on a machine's first run, "
+              "about 20 s)", file=sys.stderr)
+    planner.warm_up(model)
     bar = None
     if not args.quiet and not args.json:
         from tqdm import tqdm
@@ -49,12 +56,11 @@ def _cmd_run(args):
         if bar is not None:
             bar.write("baseline: first the receding-horizon runs it refines, at horizons "
                       + ", ".join(f"{h:g}" for h in planner.baseline.START_HORIZONS))
-        result = planner.run_baseline(terr, planner=args.planner, surrogate=args.surrogate,
-                                      leg_length=args.leg_length, progress=progress)
+        result = planner.run_baseline(terr, planner=model, leg_length=args.leg_length,
+                                      progress=progress)
     else:
-        result = planner.run(terr, planner=args.planner, horizon=args.horizon,
-                             surrogate=args.surrogate, leg_length=args.leg_length,
-                             progress=progress)
+        result = planner.run(terr, planner=model, horizon=args.horizon,
+                             leg_length=args.leg_length, progress=progress)
     if bar is not None:
         bar.close()
     rec = result.to_dict()

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import dataset, exact, surrogate
 from .exact import reference
-from .planner import run
+from .planner import make_model, run, warm_up
 from .planner.horizon import HorizonPlanner
 from .planner.model import ExactModel, to_inputs
 from .planner.nlp import Limits
@@ -108,11 +108,14 @@ def step_map_table(n=4096, n_scipy=200, progress=print):
 def runs_table(terrains=DEFAULT_TERRAINS, progress=print):
     """Whole runs, surrogate planner against exact-map planner."""
     rows = []
+    models = {name: make_model(name) for name in ("surrogate", "exact")}
+    for model in models.values():
+        warm_up(model)      # kernels loaded before the first timed replan
     for kind, seed in terrains:
         terr = Terrain.generate(kind, seed=seed)
         for planner in ("surrogate", "exact"):
             progress(f"run {kind} seed {seed} with the {planner} planner")
-            r = run(terr, planner=planner)
+            r = run(terr, planner=models[planner])
             t = r.plan_times()
             rows.append({"terrain": kind, "seed": seed, "planner": planner,
                          "arrived": bool(r.success), "status": r.status, "steps": len(r.steps),

@@ -13,7 +13,7 @@ from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
 from surrogate_hop.planner.model import ExactModel
 from surrogate_hop.planner.nlp import (FINAL, NR, R_CLR, RECEDING, THETA, X, XC, HorizonNLP,
                                         Limits)
-from surrogate_hop.planner.receding import make_model, run
+from surrogate_hop.planner.receding import make_model, run, warm_up
 from surrogate_hop.planner.sqp import SQPSolver
 from surrogate_hop.terrain import EDGE_MARGIN, Terrain
 
@@ -200,6 +200,19 @@ def test_flat_run_with_exact_planner(model):
     c = rec["counters"]
     assert c["admm_iterations"] >= c["sqp_iterations"] > 0
     assert c["solves"] >= len(rec["steps"])
+
+
+def test_warm_up_leaves_the_runs_after_it_unchanged():
+    """The warm-up plans with a planner of its own: a run after it takes the
+    same steps as one before it."""
+    model = make_model("surrogate")
+    terr = Terrain.stairs(1)
+    before = run(terr, planner=model).to_dict()["steps"]
+    warm_up(model)
+    after = run(terr, planner=model).to_dict()["steps"]
+    assert len(after) == len(before) > 0
+    for a, b in zip(after, before):
+        assert a["control"] == b["control"] and a["next_apex"] == b["next_apex"]
 
 
 def test_planner_reads_only_its_preview(model):

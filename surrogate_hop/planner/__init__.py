@@ -12,6 +12,6 @@
 """
 from .baseline import run_baseline
 from .nlp import Limits
-from .receding import RunResult, run
+from .receding import RunResult, make_model, run, warm_up
 
-__all__ = ["Limits", "RunResult", "run", "run_baseline"]
+__all__ = ["Limits", "RunResult", "make_model", "run", "run_baseline", "warm_up"]

@@ -106,6 +106,21 @@ def make_model(planner, surrogate=None, beta=exact.BETA):
     raise SurrogateHopError(f"unknown planner {planner!r}: use 'surrogate' or 'exact'")
 
 
+def warm_up(model, limits=None):
+    """Plan once on level ground with a planner of its own, and discard the
+    plan: the first replan in a process loads every numba kernel a replan
+    calls from the cache (about 0.3 s), or compiles them on a fresh install,
+    and without a warm-up that time lands in the first replan of the run.
+    A hopper would do this before its first apex. Nothing carries over into
+    later planners."""
+    from ..terrain import Terrain
+    terr = Terrain.flat()
+    z = np.array([START["x"], START["xd"], START["y"]])
+    goal = (START["xd"], START["y"], START["y"])
+    HorizonPlanner(model, limits or Limits(), 4.0).plan(z, terr.crop(z[0], z[0] + 4.0),
+                                                        terr.length, goal)
+
+
 def step_record(z0, res, plan_time, check, planner_N):
     return {
         "apex": [float(v) for v in z0],

@@ -307,8 +307,9 @@ STALL_ITERATIONS = 2
 # max_iter, each iteration's QPs running out of ADMM iterations on both OSQP
 # instances and its line search backtracking to alpha ~ 1e-10: over 1 s
 # of one replan on mixed seeds 13 and 19. On the 150 benchmark terrains,
-# side by side: ADMM iterations -18 %, whole benchmark -19 %, the longest
-# replan 1.20 s -> 0.43 s, 8 runs' MCOT moved (mean -0.03 %).
+# side by side: ADMM iterations -18 %, whole benchmark -11 to -19 %, the
+# longest replan 1.2-1.3 s -> 0.43-0.46 s, 8 runs' MCOT moved (mean
+# -0.03 %).
 FLAT_MERIT = 1e-10
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry

@@ -269,6 +269,14 @@ def test_preview_of_six_crosses_stepping_stones_seed_9():
     assert_arrived_safely(run(terr, planner="surrogate", horizon=6.0), terr)
 
 
+def test_receding_plans_do_not_end_below_the_goal_speed_on_stones_seed_42():
+    """With a terminal band symmetric about the goal speed, a plan from
+    x = 2.1 ended at 1.0 m/s at the far end of the stone at 5.5-6.4, and
+    from the apex before it no plan reached the stone at 7.85 (no_plan)."""
+    terr = Terrain.generate("stones", seed=42)
+    assert_arrived_safely(run(terr, planner="surrogate"), terr)
+
+
 def test_baseline_reaches_the_end_of_stepping_stones():
     """Executed open loop, the baseline's surrogate plan drifted into a
     ditch on this terrain; re-solved from each apex reached, it arrives, and
@@ -348,7 +356,8 @@ def test_plan_keeps_apexes_in_the_band_and_ends_near_the_goal_speed():
     _, _, apexes = hp.unpack(plan.best, z0)
     tol = 1e-6
     assert np.all(np.abs(apexes[1:, 1] - 1.1) <= APEX_SPEED_BAND + tol)
-    assert abs(apexes[-1, 1] - 1.1) <= TERMINAL_SPEED_BAND + tol
+    below, above = TERMINAL_SPEED_BAND
+    assert 1.1 - below - tol <= apexes[-1, 1] <= 1.1 + above + tol
     ground = terr.smooth_height(apexes[1:, 0])
     assert np.all(apexes[1:, 2] - ground >= 1.2 - APEX_HEIGHT_BAND - tol)
 
@@ -363,5 +372,6 @@ def test_relaxed_plan_keeps_to_the_widened_band():
     _, _, apexes = hp.unpack(plan.best, z0)
     k, tol = RELAXED_BAND_SCALE, 1e-6
     assert np.all(np.abs(apexes[1:, 1] - 1.1) <= k * APEX_SPEED_BAND + tol)
-    assert abs(apexes[-1, 1] - 1.1) <= k * TERMINAL_SPEED_BAND + tol
+    below, above = TERMINAL_SPEED_BAND
+    assert 1.1 - k * below - tol <= apexes[-1, 1] <= 1.1 + k * above + tol
     assert np.all(apexes[1:, 2] >= 1.2 - k * APEX_HEIGHT_BAND - tol)

@@ -43,11 +43,18 @@ SQP_TOL_FEAS = 1e-9
 # 0.15 131; the MCOT rises as the band narrows, +0.4 % at 0.2, +2.6 % at 0.15.)
 APEX_SPEED_BAND = 0.2
 APEX_HEIGHT_BAND = 0.1
-# The last apex of a receding plan ends nearer the goal speed still: without
-# it, plans ride the top of the band (energy per distance falls with speed)
-# and the final window, which must bring the hopper back to the start speed
-# within one preview, opens at a speed it cannot shed in time.
-TERMINAL_SPEED_BAND = 0.1
+# The last apex of a receding plan ends nearer the goal speed still, and not
+# below it: (below, above) the goal speed. Without an upper side, plans ride
+# the top of the band (energy per distance falls with speed) and the final
+# window, which must bring the hopper back to the start speed within one
+# preview, opens at a speed it cannot shed in time. Without the lower one
+# (it was 0.1, a band symmetric about the goal), a plan may end slow at the
+# far end of a stone, cheap within its preview but short of the reach the
+# next, unseen stone needs: on stones seed 42 a plan from x = 2.1 ended at
+# 1.0 m/s on the stone at 5.5-6.4, and from the apex before it no plan
+# reached the stone at 7.85. With the lower side at 0 all 150 benchmark
+# terrains arrive (149 before) and the mean MCOT is 0.3 % lower.
+TERMINAL_SPEED_BAND = (0.0, 0.1)
 RELAXED_BAND_SCALE = 2.0   # the bands' widening when no plan fits them
 FALLBACK_CANDIDATES = 3  # near-miss plans whose first step may be tried when none is feasible
 ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2)
@@ -160,10 +167,11 @@ class HorizonPlanner:
     @staticmethod
     def _band(goal, scale=1.0):
         """The apex band around the goal (the start apex), widened by ``scale``."""
-        speed, last = scale * APEX_SPEED_BAND, scale * TERMINAL_SPEED_BAND
+        speed = scale * APEX_SPEED_BAND
+        below, above = (scale * b for b in TERMINAL_SPEED_BAND)
         return {"xd_band": (goal[0] - speed, goal[0] + speed),
                 "y_rel_min": goal[2] - scale * APEX_HEIGHT_BAND,
-                "xd_last_band": (goal[0] - last, goal[0] + last)}
+                "xd_last_band": (goal[0] - below, goal[0] + above)}
 
     def _shifted(self, N, terminal, target):
         """The previous plan moved on by one step, as a start for N steps."""

@@ -45,7 +45,7 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
                 often puts the last apex where no hop can end; where the
                 preview ends in a ditch, a little past its last safe
                 foothold instead: TERMINAL_REACH in horizon.py),
-                the last apex's speed near the goal speed
+                the last apex's speed at or a little above the goal speed
                 (TERMINAL_SPEED_BAND in horizon.py),
                 or, where the preview reaches the end, x_N >= D,
                 xd_N = xd_goal, y_N = y_goal (from 1 m before the preview

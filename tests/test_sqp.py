@@ -4,6 +4,8 @@ References: the KKT linear system of an equality-constrained QP (numpy),
 the published optimum of Hock-Schittkowski 71 and scipy's SLSQP.  Budgets are
 iteration and evaluation counts, never wall-clock times.
 """
+from types import SimpleNamespace
+
 import numpy as np
 import osqp
 import pytest
@@ -515,6 +517,71 @@ def test_a_multi_start_stops_where_the_merit_stops_falling():
         np.testing.assert_allclose(res.x, HS071_X, rtol=1e-7)
         assert res.f == pytest.approx(HS071_F, rel=1e-8)
         assert res.max_violation < 1e-9
+
+
+class MaratosProblem(DenseProblem):
+    """Nocedal & Wright, Example 15.4: min 2 (x0^2 + x1^2 - 1) - x0 on the
+    unit circle; solution (1, 0), multiplier 3/2. From a point on the
+    circle the full SQP step raises both f and the violation: the l1 merit
+    rejects it (the Maratos effect) unless it is corrected."""
+
+    def __init__(self):
+        def fun(x):
+            r = x @ x
+            return 2.0 * (r - 1.0) - x[0], 4.0 * x - np.array([1.0, 0.0]), \
+                np.array([r - 1.0]), 2.0 * x[None, :]
+        super().__init__(2, 1, fun, cl=[0.0], cu=[0.0])
+
+    def hessian(self, x, y_c):
+        return (4.0 + 2.0 * y_c[0]) * np.eye(2)
+
+
+MARATOS_START = np.array([np.cos(0.3), np.sin(0.3)])
+MARATOS_Y0 = np.array([-1.5, 0.0, 0.0])   # OSQP's sign: L = f + y'c
+
+
+def test_second_order_correction_overcomes_the_maratos_effect():
+    solver = SQPSolver(MaratosProblem(), hessian="exact")
+    res = solver.solve(MARATOS_START, MARATOS_Y0)
+    assert res.success
+    np.testing.assert_allclose(res.x, [1.0, 0.0], atol=1e-6)
+    assert solver.soc_accepted >= 1
+
+
+def test_second_order_correction_only_after_a_solved_qp(monkeypatch):
+    """The correction re-solves the QP to refine an exact step; after a QP
+    OSQP did not finish (here every one is reported "solved inaccurate")
+    the step is only a direction, and its correction is not tried. From
+    this start, with the right multiplier, the first full step is the one
+    the merit rejects."""
+    real = SQPSolver._osqp_solve
+    solved = int(osqp.SolverStatus.OSQP_SOLVED)
+    inaccurate = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+    tried = []
+
+    def unfinished(self, *args, **kwargs):
+        r = real(self, *args, **kwargs)
+        status = int(r.info.status_val)
+        if status == solved:
+            status = inaccurate
+        return SimpleNamespace(x=r.x, y=r.y, info=SimpleNamespace(status_val=status,
+                                                                  iter=r.info.iter))
+
+    real_soc = SQPSolver._second_order_correction
+
+    def counted(self, *args, **kwargs):
+        tried.append(1)
+        return real_soc(self, *args, **kwargs)
+
+    monkeypatch.setattr(SQPSolver, "_osqp_solve", unfinished)
+    monkeypatch.setattr(SQPSolver, "_second_order_correction", counted)
+    res = SQPSolver(MaratosProblem(), hessian="exact", max_iter=10).solve(MARATOS_START,
+                                                                         MARATOS_Y0)
+    assert res.iterations > 1 and not tried
+    # with the statuses as they are, that step is corrected
+    monkeypatch.setattr(SQPSolver, "_osqp_solve", real)
+    SQPSolver(MaratosProblem(), hessian="exact", max_iter=10).solve(MARATOS_START, MARATOS_Y0)
+    assert tried
 
 
 def test_line_search_failure_is_reported_and_counted():

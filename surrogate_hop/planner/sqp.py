@@ -141,9 +141,12 @@ regularised retry as a failed QP, then the status ``"line_search_failed"``
 A step with ``D >= 0`` (possible only through QP inexactness or a
 restoration step that removes no violation) is not searched but counts as a
 failed search, since accepting tiny steps within rounding noise would stall
-the method. When the full step of an ordinary QP fails the Armijo test, one
-second-order correction is tried before backtracking (the Maratos effect;
-``_second_order_correction``).
+the method. When the full step of an ordinary QP that OSQP solved fails the
+Armijo test, one second-order correction is tried before backtracking (the
+Maratos effect; ``_second_order_correction``). After a QP it did not finish
+the step is only a direction, and a correction of it cost a second
+unfinished QP: on a planner start whose QPs all ran out of ADMM iterations
+(mixed seed 19), four fifths of its QP time.
 
 Convergence
 -----------
@@ -1142,8 +1145,8 @@ class SQPSolver:
                 # A step that the linear model says cannot lower the merit is
                 # not searched: tiny accepted steps would stall the method.
                 # (The second-order correction re-solves the ordinary QP: not
-                # for restoration steps.)
-                self._soc_data = None if restoring else (g, c, jd, yq)
+                # for restoration steps, nor after a QP OSQP did not finish.)
+                self._soc_data = (g, c, jd, yq) if qp_solved and not restoring else None
                 step = (self._line_search(x, p, f + mu * viol, slope, mu)
                         if slope < 0.0 else None)
                 if step is None:

@@ -459,13 +459,19 @@ class HorizonNLP:
         return f, self.grad, self.c, self.jac_data
 
     def hessian(self, w, y_c):
-        """Dense Hessian of the Lagrangian f + y_c' c at ``w`` (module doc)."""
+        """Dense Hessian of the Lagrangian f + y_c' c at ``w`` (module doc).
+
+        The strided slices go to the kernel as contiguous copies: at N = 1
+        numpy flags them contiguous, at N > 1 not, and each layout would be
+        a numba compilation of its own (0.6 s in the middle of a run, on a
+        fresh install)."""
         if self._w_evaluated is None or not np.array_equal(w, self._w_evaluated):
             self.evaluate(w)
         HY, HG = self.model.hessians(self.S)
         W = w.reshape(self.N, NV)
         _hessian_kernel(self.z0, W, self.S, HY, HG, np.asarray(y_c, dtype=float),
-                        self.J[:, 3, :], float(self.Ym[:, 3].sum()),
+                        np.ascontiguousarray(self.J[:, 3, :]), float(self.Ym[:, 3].sum()),
                         self.clear_x, self.clear_h, self._pp[2], self._pp[3],
-                        self.xl[XC::NV], self.xu[XC::NV], self._gidx, self._hel, self.H)
+                        np.ascontiguousarray(self.xl[XC::NV]),
+                        np.ascontiguousarray(self.xu[XC::NV]), self._gidx, self._hel, self.H)
         return self.H

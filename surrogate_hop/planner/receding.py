@@ -115,10 +115,12 @@ def warm_up(model, limits=None):
     later planners."""
     from ..terrain import Terrain
     terr = Terrain.flat()
-    z = np.array([START["x"], START["xd"], START["y"]])
     goal = (START["xd"], START["y"], START["y"])
-    HorizonPlanner(model, limits or Limits(), 4.0).plan(z, terr.crop(z[0], z[0] + 4.0),
-                                                        terr.length, goal)
+    hp = HorizonPlanner(model, limits or Limits(), 4.0)
+    # a receding plan from the start, and a final one near the end
+    for x in (START["x"], terr.length - 1.5):
+        z = np.array([x, START["xd"], START["y"]])
+        hp.plan(z, terr.crop(x, x + 4.0), terr.length, goal)
 
 
 def step_record(z0, res, plan_time, check, planner_N):

@@ -107,12 +107,12 @@ def make_model(planner, surrogate=None, beta=exact.BETA):
 
 
 def warm_up(model, limits=None):
-    """Plan once on level ground with a planner of its own, and discard the
-    plan: the first replan in a process loads every numba kernel a replan
-    calls from the cache (about 0.3 s), or compiles them on a fresh install,
-    and without a warm-up that time lands in the first replan of the run.
-    A hopper would do this before its first apex. Nothing carries over into
-    later planners."""
+    """Plan on level ground with a planner of its own, a receding plan from
+    the start and a final one near the end, and discard the plans: the first
+    replan in a process loads every numba kernel a replan calls from the
+    cache (about 0.3 s), or compiles them on a fresh install, and without a
+    warm-up that time lands in the run's replans. A hopper would do this
+    before its first apex. Nothing carries over into later planners."""
     from ..terrain import Terrain
     terr = Terrain.flat()
     goal = (START["xd"], START["y"], START["y"])

@@ -878,9 +878,9 @@ class SQPSolver:
         a constant, so the step is unchanged, but it lifts the directions the
         constraints already fix (rho grows tenfold until the spectrum is
         positive, from AUGMENT_RHO0 to AUGMENT_RHO_MAX; it starts where the
-        last iteration's ended, in this solve or the last). Whatever curvature is still
-        negative, in the constraints' null space, is flipped and floored at
-        EIG_FLOOR relative to the largest eigenvalue.
+        last iteration's ended, in this solve or the last). Whatever
+        curvature is still negative, in the constraints' null space, is
+        flipped and floored at EIG_FLOOR relative to the largest eigenvalue.
 
         (Starting rho afresh at every iteration cost three eigendecompositions
         an iteration on the planner's problems, whose rho ended at

@@ -411,6 +411,8 @@ def test_user_errors_raise_package_error():
         SQPSolver(problem)
     with pytest.raises(SurrogateHopError, match="osqp"):
         SQPSolver(hs071(), osqp_settings={"bogus": 1})
+    with pytest.raises(SurrogateHopError, match="coarse_eps"):
+        SQPSolver(hs071(), coarse_eps=0.0)
     solver = SQPSolver(hs071())
     with pytest.raises(SurrogateHopError, match="x0"):
         solver.solve(np.zeros(3))
@@ -519,6 +521,31 @@ def test_a_multi_start_stops_where_the_merit_stops_falling():
         assert res.max_violation < 1e-9
 
 
+def test_coarse_admm_finished_by_the_active_set_solve():
+    """With coarse_eps the QPs stop ADMM at 1e-3 and the active-set solve
+    finishes them: the same optimum, fewer ADMM iterations."""
+    fine = SQPSolver(hs071())
+    ref = fine.solve(HS071_START)
+    coarse = SQPSolver(hs071(), coarse_eps=1e-3)
+    res = coarse.solve(HS071_START)
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    assert kkt_residual(hs071(), res) < 1e-6
+    assert coarse.active_set_solves >= res.iterations - 1
+    assert fine.active_set_solves == 0
+    assert res.qp_iterations < ref.qp_iterations
+
+
+def test_an_active_set_that_fails_its_test_goes_back_to_admm(monkeypatch):
+    # every active-set result rejected: ADMM must finish each QP as before
+    monkeypatch.setattr(sqp, "active_set_solve", lambda *args: False)
+    solver = SQPSolver(hs071(), coarse_eps=1e-3)
+    res = solver.solve(HS071_START)
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    assert solver.active_set_solves == 0
+
+
 class MaratosProblem(DenseProblem):
     """Nocedal & Wright, Example 15.4: min 2 (x0^2 + x1^2 - 1) - x0 on the
     unit circle; solution (1, 0), multiplier 3/2. From a point on the
@@ -560,12 +587,8 @@ def test_second_order_correction_only_after_a_solved_qp(monkeypatch):
     tried = []
 
     def unfinished(self, *args, **kwargs):
-        r = real(self, *args, **kwargs)
-        status = int(r.info.status_val)
-        if status == solved:
-            status = inaccurate
-        return SimpleNamespace(x=r.x, y=r.y, info=SimpleNamespace(status_val=status,
-                                                                  iter=r.info.iter))
+        status, p, y = real(self, *args, **kwargs)
+        return (inaccurate if status == solved else status), p, y
 
     real_soc = SQPSolver._second_order_correction
 

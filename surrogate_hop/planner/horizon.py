@@ -30,6 +30,14 @@ SQP_ABANDON = (20, 1e-2)  # drop a start still this infeasible after this many i
 BUDGET_FIRST = (SQP_MAX_ITER, SQP_ABANDON, STALL_ITERATIONS)
 BUDGET_WITH_PLAN = (40, (12, 1e-2), STALL_ITERATIONS)
 QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing refines
+# Each QP's ADMM first stops at this accuracy, and an active-set solve
+# finishes it if the result passes the QP's optimality test (sqp.py,
+# coarse_eps; qpcheck.py); otherwise ADMM goes on to QP_SETTINGS. On the
+# 30 terrains of seeds 0-9, side by side: ADMM iterations -33 %, replan
+# median -26 %, all 30 arrive, mean MCOT +0.3 % (7 runs moved; stairs:3
+# and stairs:9 +6 %, stones:2 -2.7 %). 1e-2 and 1e-4 cut fewer ADMM
+# iterations (on nine runs, in a prototype: -21 % and -11 %, against -30 %).
+QP_COARSE_EPS = 1e-3
 SQP_TOL_FEAS = 1e-9
 # A receding plan is free at its far end, and energy per distance falls as the
 # hopper goes faster and lower, so unconstrained previews drift step after step
@@ -127,7 +135,8 @@ class HorizonPlanner:
             self._solvers[key] = (nlp, SQPSolver(nlp, max_iter=max_iter, tol_opt=SQP_TOL_OPT,
                                                  tol_feas=SQP_TOL_FEAS, hessian=SQP_HESSIAN,
                                                  abandon=abandon, stall_iterations=stall,
-                                                 osqp_settings=QP_SETTINGS))
+                                                 osqp_settings=QP_SETTINGS,
+                                                 coarse_eps=QP_COARSE_EPS))
         return self._solvers[key]
 
     def problems(self, z0, view, length, goal):

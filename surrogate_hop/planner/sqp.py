@@ -53,6 +53,17 @@ which OSQP's adaptive rho runs out of :data:`ADAPTIVE_RHO_ITER` iterations
 is solved again from the same start by a second instance with rho fixed
 (``_osqp_solve``; the constant's comment says why).
 
+With ``coarse_eps`` (the planner's setting), ADMM first stops at that
+coarser accuracy, without OSQP's polishing, and :mod:`.qpcheck` solves the
+QP on the active set read off the ADMM point, keeping the result only if it
+passes the QP's optimality test (feasibility, stationarity, the signs of
+the active rows' multipliers) to :data:`ACTIVE_SET_TOL`. A result that
+fails sends ADMM on from where it stopped, to the accuracy of
+``osqp_settings``. Both the ordinary and the restoration QPs are solved
+this way. (OSQP's own polish is no such test: it reports success whenever
+it improves on the ADMM residuals, which a wrong active set can do; taking
+its word at 1e-3 put feet in ditches on four of nine benchmark runs.)
+
 OSQP outcomes are handled as follows:
 
 * solved, solved-inaccurate or time limit: the step is used if it is
@@ -189,6 +200,7 @@ import osqp
 from scipy import sparse
 
 from ..errors import SurrogateHopError
+from .qpcheck import active_set_solve
 
 # --- OSQP -------------------------------------------------------------------
 # osqp >= 1.0 setting names (0.6 called polishing "polish").  The SQP's
@@ -261,6 +273,10 @@ _QP_MAX_ITER = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 # they are what is left once restoration has failed.
 ADAPTIVE_RHO_ITER = 1000
 FIXED_RHO = 1.0
+# Optimality tolerance of the active-set solve that finishes a coarse ADMM
+# solve (``coarse_eps``, see qpcheck): tighter than the ADMM accuracy it
+# replaces, loose enough for the round-off of a dense solve.
+ACTIVE_SET_TOL = 1e-7
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
 # The QP of an iteration: the ordinary one; the restoration QP, when that is
 # infeasible; the held QP, when the restoration step cannot lower the merit.
@@ -484,6 +500,12 @@ class SQPSolver:
         adding ``rho J_E' J_E`` (equality rows; it leaves the QP step
         unchanged) and flipping any eigenvalue still negative (Newton-SQP;
         the line search still globalises; see ``_set_exact_hessian``).
+    coarse_eps : float, optional
+        ADMM accuracy (OSQP's ``eps_abs`` and ``eps_rel``) of a first,
+        coarse solve of each QP, finished by an active-set solve that is
+        kept only if it passes the QP's optimality test (:mod:`.qpcheck`);
+        otherwise ADMM goes on to the accuracy of ``osqp_settings``.
+        Default: no coarse solve.
 
     Attributes
     ----------
@@ -495,6 +517,9 @@ class SQPSolver:
         ``max_iter`` leaves it none or adaptive rho is off.
     fixed_rho_solves : int
         QPs handed on to it, over the solver's life.
+    active_set_solves : int
+        QPs finished by the active-set solve (``coarse_eps``), over the
+        solver's life.
     P_nnz, A_nnz : int
         Fixed number of stored entries of the QP matrices ``P`` and ``A``.
     max_iter, abandon, stall_iterations
@@ -504,7 +529,8 @@ class SQPSolver:
     def __init__(self, problem, *, max_iter=50, tol_opt=1e-6, tol_feas=1e-8,
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
-                 hessian="bfgs", abandon=None, stall_iterations=None):
+                 hessian="bfgs", abandon=None, stall_iterations=None,
+                 coarse_eps=None):
         n, m = int(problem.n), int(problem.m)
         if hessian not in ("bfgs", "exact"):
             raise SurrogateHopError(f"hessian must be 'bfgs' or 'exact', got {hessian!r}")
@@ -515,6 +541,10 @@ class SQPSolver:
         self.second_order_correction = True
         self.soc_accepted = 0   # second-order corrections that were taken
         self.stall_iterations = stall_iterations
+        if coarse_eps is not None and not (math.isfinite(coarse_eps) and coarse_eps > 0):
+            raise SurrogateHopError(f"coarse_eps must be a positive number or None, got {coarse_eps}")
+        self.coarse_eps = None if coarse_eps is None else float(coarse_eps)
+        self.active_set_solves = 0   # QPs finished by the active-set solve
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
             raise SurrogateHopError(
@@ -618,6 +648,7 @@ class SQPSolver:
             settings.update(osqp_settings)
         self.osqp_settings = settings
         self._polishing = bool(settings.get("polishing"))
+        self._eps_fine = (float(settings["eps_abs"]), float(settings["eps_rel"]))
         self._J_dense = np.zeros((m, n))   # for the Newton Hessian and restoration QPs
         self.fixed_rho_solves = 0   # QPs handed on to the fixed-rho instance
         self.qp = osqp.OSQP()
@@ -763,8 +794,7 @@ class SQPSolver:
             self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=l, u=u)
         else:
             self.qp.update(q=self._q, l=l, u=u)
-        res = self._osqp_solve(p_ws, y_ws)
-        status = int(res.info.status_val)
+        status, p, y = self._osqp_solve(p_ws, y_ws, self._B, jd)
         if status == _QP_MAX_ITER and not hold:
             # neither instance solved it: taken as inconsistent (see the
             # comment at ADAPTIVE_RHO_ITER)
@@ -772,23 +802,56 @@ class SQPSolver:
         if status in _QP_INFEASIBLE:
             return _QP_PRIMAL_INFEASIBLE, None, None
         if status in _QP_USABLE:
-            p = np.array(res.x)
-            y = np.array(res.y)
             if math.isfinite(float(p.dot(p)) + float(y.dot(y))):
                 self._qp_solved = status == _QP_SOLVED
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
-    def _osqp_solve(self, p_ws, y_ws, polish=True):
-        """Solve the QP loaded into ``self.qp`` from ``(p_ws, y_ws)``; if
-        adaptive rho runs out of iterations, solve it again with rho fixed
-        (:data:`ADAPTIVE_RHO_ITER`). ``polish=False`` skips polishing."""
-        res = self._run_osqp(self.qp, p_ws, y_ws, polish)
-        if int(res.info.status_val) == _QP_MAX_ITER and self.qp_fixed_rho is not None:
+    def _osqp_solve(self, p_ws, y_ws, P, jd, polish=True):
+        """Solve the QP loaded into ``self.qp`` from ``(p_ws, y_ws)``; returns
+        ``(status, p, y)``, OSQP's status value and copies of its pair.
+
+        With ``coarse_eps`` set, ADMM first stops at that accuracy and the
+        active-set solve of :mod:`.qpcheck` (on the dense ``P`` and the
+        Jacobian values ``jd`` of the loaded QP) finishes the QP if its
+        result passes the QP's optimality test; if not, ADMM goes on from
+        where it stopped, to the full accuracy. If adaptive rho runs out of
+        iterations, the QP is solved again with rho fixed
+        (:data:`ADAPTIVE_RHO_ITER`). ``polish=False`` skips OSQP's polishing.
+        """
+        qp = self.qp
+        status = None
+        if self.coarse_eps is not None:
+            eps = self.coarse_eps
+            qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=False)
+            qp.warm_start(x=p_ws, y=y_ws)
+            res = qp.solve(raise_error=False)
+            qp.update_settings(eps_abs=self._eps_fine[0], eps_rel=self._eps_fine[1],
+                               polishing=self._polishing)
+            self._n_qp_iter += int(res.info.iter)
+            status = int(res.info.status_val)
+            if status in _QP_INFEASIBLE:
+                return status, None, None
+            if status == _QP_SOLVED:
+                p, y = np.empty(self.n), np.empty(self.m + self.n)
+                if active_set_solve(P, self._q, jd, self._jac_rows, self._jac_cols,
+                                    self._l, self._u, res.x, res.y, ACTIVE_SET_TOL, p, y):
+                    self.active_set_solves += 1
+                    return status, p, y
+            if status != _QP_MAX_ITER:
+                p_ws, y_ws = res.x, res.y    # ADMM goes on from there
+                status = None
+        if status is None:
+            res = self._run_osqp(qp, p_ws, y_ws, polish)
+            status = int(res.info.status_val)
+        if status == _QP_MAX_ITER and self.qp_fixed_rho is not None:
             self.qp_fixed_rho.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
             res = self._run_osqp(self.qp_fixed_rho, p_ws, y_ws, polish)
+            status = int(res.info.status_val)
             self.fixed_rho_solves += 1
-        return res
+        if status in _QP_INFEASIBLE:
+            return status, None, None
+        return status, np.array(res.x), np.array(res.y)
 
     def _run_osqp(self, qp, p_ws, y_ws, polish):
         """One warm-started solve of an OSQP instance, ADMM iterations counted."""
@@ -828,10 +891,9 @@ class SQPSolver:
         self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
-        res = self._osqp_solve(p_ws, y_ws, polish=False)
+        status, p, _ = self._osqp_solve(p_ws, y_ws, P, jd, polish=False)
         self._qp_solved = False     # no multipliers of the NLP in this QP
-        if int(res.info.status_val) in _QP_USABLE:
-            p = np.array(res.x)
+        if status in _QP_USABLE:
             if math.isfinite(float(p.dot(p))):
                 return _QP_OK, p
         return _QP_FAILED, None

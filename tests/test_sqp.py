@@ -521,6 +521,38 @@ def test_a_multi_start_stops_where_the_merit_stops_falling():
         assert res.max_violation < 1e-9
 
 
+def _tiny_steps(monkeypatch):
+    """Let the line search take only 1e-12 of each step, as rounding noise
+    in the merit let it do on a planner start (stairs seed 3)."""
+    real = SQPSolver._line_search
+
+    def tiny(self, x, p, phi0, slope, mu):
+        return real(self, x, 1e-12 * p, phi0, 1e-12 * slope, mu)
+
+    monkeypatch.setattr(SQPSolver, "_line_search", tiny)
+
+
+def _square_root_problem():
+    # x0^2 = 4 with x0 <= 1.5: from x0 = 1 the linearisation asks for
+    # x0 = 2.5, so the QP is infeasible, and the restoration step (to the
+    # bound) is predicted to remove a third of the violation
+    def fun(x):
+        return 0.0, np.zeros(1), np.array([x[0] ** 2]), np.array([[2.0 * x[0]]])
+
+    return DenseProblem(1, 1, fun, xl=[0.0], xu=[1.5], cl=[4.0], cu=[4.0])
+
+
+def test_restoration_steps_that_leave_the_merit_flat_stop_a_multi_start(monkeypatch):
+    _tiny_steps(monkeypatch)
+    x0 = np.ones(1)
+    cut = SQPSolver(_square_root_problem(), max_iter=30,
+                    stall_iterations=sqp.STALL_ITERATIONS).solve(x0)
+    assert cut.status == "stalled" and cut.iterations == sqp.STALL_ITERATIONS
+    full = SQPSolver(_square_root_problem(), max_iter=30).solve(x0)
+    assert full.status == "max_iter"
+    np.testing.assert_allclose([cut.x[0], full.x[0]], 1.0, atol=1e-9)  # no progress
+
+
 def test_coarse_admm_finished_by_the_active_set_solve():
     """With coarse_eps the QPs stop ADMM at 1e-3 and the active-set solve
     finishes them: the same optimum, fewer ADMM iterations."""

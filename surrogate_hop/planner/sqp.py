@@ -175,10 +175,10 @@ at the current point with the new QP multipliers, and after each accepted
 step at the new point.  A QP step with ``||p||_inf <= tol_step`` also ends the
 solve: ``"converged"`` if the point is feasible, ``"infeasible"`` if not
 (a stationary point of the infeasibility).  With ``stall_iterations`` set,
-ordinary steps that leave the merit where it was (:data:`FLAT_MERIT`) in
-that many consecutive iterations end it as ``"stalled"``, at the point
-reached.  Otherwise the solve stops with ``"max_iter"`` after ``max_iter``
-SQP iterations.
+steps (ordinary or restoration) that leave the merit where it was
+(:data:`FLAT_MERIT`) in that many consecutive iterations end it as
+``"stalled"``, at the point reached.  Otherwise the solve stops with
+``"max_iter"`` after ``max_iter`` SQP iterations.
 
 Counting
 --------
@@ -318,7 +318,7 @@ STALL_FRACTION = 0.1
 # violation finds its linearisation stationary (the held QP follows).
 RESTORATION_STATIONARY = 1e-6
 STALL_ITERATIONS = 2
-# A multi-start solve whose ordinary steps lower the l1 merit by at most
+# A multi-start solve whose steps lower the l1 merit by at most
 # FLAT_MERIT (relative) in STALL_ITERATIONS consecutive iterations stops
 # with status "stalled" at the point reached: it is as good as the solve
 # gets. Without this, planner starts that had stopped moving (violation
@@ -328,7 +328,11 @@ STALL_ITERATIONS = 2
 # of one replan on mixed seeds 13 and 19. On the 150 benchmark terrains,
 # side by side: ADMM iterations -18 %, whole benchmark -11 to -19 %, the
 # longest replan 1.2-1.3 s -> 0.43-0.46 s, 8 runs' MCOT moved (mean
-# -0.03 %).
+# -0.03 %). Restoration steps count too: on stairs seed 3 a start
+# alternated ordinary QPs whose steps the line search rejected with
+# restoration steps it accepted at alpha ~ 1e-12 (the merit's rounding
+# noise), violation fixed at 1.9e-5, for 40 iterations and 0.47 s of one
+# replan; it now stops after 9.
 FLAT_MERIT = 1e-10
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
@@ -491,7 +495,7 @@ class SQPSolver:
         Stop as ``"infeasible"`` after this many consecutive restoration
         steps predicted to remove less than :data:`STALL_FRACTION` of the
         violation, and as ``"stalled"`` after this many consecutive
-        ordinary steps that lower the merit by at most :data:`FLAT_MERIT`
+        steps that lower the merit by at most :data:`FLAT_MERIT`
         (a multi-start's cuts; default: never).
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
@@ -1121,7 +1125,7 @@ class SQPSolver:
         iterations = 0
         tol_step = self.tol_step
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
-        flat = 0      # consecutive ordinary steps that left the merit where it was
+        flat = 0      # consecutive steps that left the merit where it was
         while status is None:
             if iterations == self.max_iter:
                 status = "max_iter"
@@ -1233,7 +1237,7 @@ class SQPSolver:
             stalled = (stalled + 1 if restoring and
                        viol_model > (1.0 - STALL_FRACTION) * viol_before else 0)
             phi_before = f + mu * viol_before
-            flat = (flat + 1 if not restoring and phi_before - (f_new + mu * viol)
+            flat = (flat + 1 if phi_before - (f_new + mu * viol)
                     <= FLAT_MERIT * (1.0 + abs(phi_before)) else 0)
             # Only a solved QP's duals become the multipliers: those of an
             # unfinished ADMM can be far off, and through the Newton Hessian

@@ -660,8 +660,13 @@ class SQPSolver:
         try:
             total = int(settings["max_iter"])
             adaptive = min(ADAPTIVE_RHO_ITER, total) if settings.get("adaptive_rho") else total
+            # with coarse_eps the instance is kept at that accuracy between
+            # QPs, without polishing; the fine settings are set only for a QP
+            # that ADMM has to finish (_osqp_solve)
+            coarse = ({} if self.coarse_eps is None else
+                      dict(eps_abs=self.coarse_eps, eps_rel=self.coarse_eps, polishing=False))
             self.qp.setup(P, self._q, A, np.full(m + n, -1.0),
-                          np.full(m + n, 1.0), **dict(settings, max_iter=adaptive))
+                          np.full(m + n, 1.0), **dict(settings, max_iter=adaptive, **coarse))
             if adaptive < total:
                 self.qp_fixed_rho = osqp.OSQP()
                 self.qp_fixed_rho.setup(P, self._q, A, np.full(m + n, -1.0),
@@ -826,12 +831,8 @@ class SQPSolver:
         qp = self.qp
         status = None
         if self.coarse_eps is not None:
-            eps = self.coarse_eps
-            qp.update_settings(eps_abs=eps, eps_rel=eps, polishing=False)
             qp.warm_start(x=p_ws, y=y_ws)
             res = qp.solve(raise_error=False)
-            qp.update_settings(eps_abs=self._eps_fine[0], eps_rel=self._eps_fine[1],
-                               polishing=self._polishing)
             self._n_qp_iter += int(res.info.iter)
             status = int(res.info.status_val)
             if status in _QP_INFEASIBLE:
@@ -843,9 +844,14 @@ class SQPSolver:
                     self.active_set_solves += 1
                     return status, p, y
             if status != _QP_MAX_ITER:
-                p_ws, y_ws = res.x, res.y    # ADMM goes on from there
-                status = None
-        if status is None:
+                # ADMM goes on from there, to the fine accuracy
+                qp.update_settings(eps_abs=self._eps_fine[0], eps_rel=self._eps_fine[1],
+                                   polishing=self._polishing)
+                res = self._run_osqp(qp, res.x, res.y, polish)
+                status = int(res.info.status_val)
+                qp.update_settings(eps_abs=self.coarse_eps, eps_rel=self.coarse_eps,
+                                   polishing=False)
+        else:
             res = self._run_osqp(qp, p_ws, y_ws, polish)
             status = int(res.info.status_val)
         if status == _QP_MAX_ITER and self.qp_fixed_rho is not None:

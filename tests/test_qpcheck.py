@@ -45,11 +45,11 @@ def qp_with_known_solution(seed, n=8, m=5):
                 cols=cols.ravel().astype(np.int64), l=l, u=u, x=x, y=y)
 
 
-def call(qp, x, y, P=None):
+def call(qp, x, y, P=None, updates=0):
     n, mn = qp["x"].size, qp["y"].size
     x_out, y_out = np.empty(n), np.empty(mn)
     ok = active_set_solve(qp["P"] if P is None else P, qp["q"], qp["jd"], qp["rows"],
-                          qp["cols"], qp["l"], qp["u"], x, y, TOL, x_out, y_out)
+                          qp["cols"], qp["l"], qp["u"], x, y, TOL, updates, x_out, y_out)
     return ok, x_out, y_out
 
 
@@ -98,7 +98,7 @@ def test_agrees_with_osqp_on_a_random_qp():
     rows, cols = np.indices((m, n))
     x_out, y_out = np.empty(n), np.empty(m + n)
     ok = active_set_solve(P, q, J.ravel(), rows.ravel().astype(np.int64),
-                          cols.ravel().astype(np.int64), l, u, res.x, res.y, TOL,
+                          cols.ravel().astype(np.int64), l, u, res.x, res.y, TOL, 0,
                           x_out, y_out)
     assert ok
     assert np.sum(np.abs(exact.y) > 1e-6) >= 3     # a few rows are active
@@ -140,3 +140,25 @@ def test_dependent_active_rows_are_rejected():
     qp["l"][1] = qp["u"][1] = qp["l"][0]
     ok, _, _ = call(qp, qp["x"], qp["y"])
     assert not ok
+
+
+def test_active_set_steps_repair_a_row_left_out():
+    # the pair of test_a_row_wrongly_left_out_fails_the_feasibility_test, with
+    # primal-dual active-set steps allowed: the violated row joins the
+    # active set and the solution is found
+    qp = qp_with_known_solution(1)
+    y = qp["y"].copy()
+    x_in = qp["x"] + 0.5 * np.linalg.lstsq(qp["J"][3:4], [1.0], rcond=None)[0]
+    y[3] = 0.0
+    ok, x_out, y_out = call(qp, x_in, y, updates=3)
+    assert ok
+    np.testing.assert_allclose(x_out, qp["x"], atol=1e-10)
+    np.testing.assert_allclose(y_out, qp["y"], atol=1e-9)
+
+
+def test_active_set_steps_drop_a_row_of_the_wrong_sign():
+    qp = dict(P=np.ones((1, 1)), q=np.array([-1.0]), jd=np.empty(0),
+              rows=np.empty(0, np.int64), cols=np.empty(0, np.int64),
+              l=np.array([0.0]), u=np.array([np.inf]), x=np.zeros(1), y=np.zeros(1))
+    ok, x_out, y_out = call(qp, np.array([0.0]), np.array([-0.5]), updates=1)
+    assert ok and x_out[0] == pytest.approx(1.0) and y_out[0] == 0.0

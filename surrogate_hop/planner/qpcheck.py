@@ -17,7 +17,11 @@ with OSQP's polishing rule, solves the equality-constrained QP on it
 densely, and accepts the result only if it satisfies the QP's optimality
 conditions to ``tol``: primal feasibility of every row, stationarity, and
 the sign of every active row's multiplier. A wrong active set fails one of
-them, and the SQP then finishes ADMM at full accuracy. (OSQP's own polish
+them; the same rule read off the failed solution then gives the next
+active set (violated rows join it, rows whose multiplier has the wrong sign
+leave: a primal-dual active-set step, as in Hintermueller, Ito and Kunisch,
+SIAM J. Optim. 13, 2002), a few times, and if none passes, the SQP finishes
+ADMM at full accuracy. (OSQP's own polish
 reports success whenever it improves on the ADMM residuals, which a wrong
 active set can do.)
 
@@ -36,61 +40,40 @@ PIVOT_FLOOR = 1e-13
 
 
 @njit(cache=True)
-def active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x, y, tol, x_out, y_out):
-    """Solve the QP on the active set of the ADMM pair ``(x, y)``; test it.
-
-    Parameters
-    ----------
-    P : ndarray, shape (n, n)
-        The QP Hessian; only its upper triangle is read (as OSQP does).
-    q : ndarray, shape (n,)
-    jd, jac_rows, jac_cols : ndarray, shape (nnz,)
-        The values of ``J`` and their (row, column) indices.
-    l, u : ndarray, shape (m + n,)
-        Row bounds in OSQP's order; infinite where a row is one-sided.
-    x, y : ndarray, shapes (n,) and (m + n,)
-        The ADMM pair the active set is read from.
-    tol : float
-        Tolerance of the optimality test: primal violation ``<= tol (1 +
-        |bound|)``, stationarity ``<= tol (1 + max|q|)``, an active row's
-        multiplier on the wrong side ``<= tol (1 + max|y|)``.
-    x_out, y_out : ndarray, shapes (n,) and (m + n,)
-        Receive the solution (written also when the test fails).
-
-    Returns
-    -------
-    bool
-        True if ``(x_out, y_out)`` passed the test: it is the QP's solution.
-    """
-    n = q.size
-    m = l.size - n
-    J = np.zeros((m, n))
-    for k in range(jd.size):
-        J[jac_rows[k], jac_cols[k]] = jd[k]
-    Ps = np.empty((n, n))
-    for i in range(n):
-        for j in range(i, n):
-            Ps[i, j] = P[i, j]
-            Ps[j, i] = P[i, j]
-    # row values A x and OSQP's active-set rule (polish.c, form_Ared):
-    # lower active if z - l < -y, upper active if u - z < y, with z = A x
-    side = np.zeros(m + n, dtype=np.int64)   # -1 lower, +1 upper, 2 equality
-    target = np.zeros(m + n)
+def _classify(J, l, u, x, y, side, target):
+    """OSQP's active-set rule (polish.c, form_Ared), with z = A x: row i is
+    lower-active if z_i - l_i < -y_i, upper-active if u_i - z_i < y_i; an
+    equality row is always active. Fills ``side`` (-1 lower, +1 upper,
+    2 equality, 0 inactive) and ``target`` (the bound held); returns whether
+    ``side`` changed."""
+    m, n = J.shape
+    changed = False
     for i in range(m + n):
         a = x[i - m] if i >= m else 0.0
         if i < m:
             for j in range(n):
                 a += J[i, j] * x[j]
         if l[i] == u[i]:
-            side[i] = 2
-            target[i] = l[i]
+            s, t = 2, l[i]
         elif a - l[i] < -y[i]:
-            side[i] = -1
-            target[i] = l[i]
+            s, t = -1, l[i]
         elif u[i] - a < y[i]:
-            side[i] = 1
-            target[i] = u[i]
-    # variables at an active bound are fixed; the rest are solved for
+            s, t = 1, u[i]
+        else:
+            s, t = 0, 0.0
+        if s != side[i]:
+            changed = True
+        side[i] = s
+        target[i] = t
+    return changed
+
+
+@njit(cache=True)
+def _equality_qp(Ps, q, J, side, target, x_out, y_out):
+    """Solve the QP with the rows of ``side`` held at ``target`` as
+    equalities (the variables at a bound drop out); False if the reduced
+    KKT matrix is singular to PIVOT_FLOOR."""
+    m, n = J.shape
     free = np.empty(n, dtype=np.int64)
     n_free = 0
     for j in range(n):
@@ -161,40 +144,104 @@ def active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x, y, tol, x_out, y_out
         y_out[i] = 0.0
     for r in range(n_rows):
         y_out[rows[r]] = sol[n_free + r]
-    # the fixed variables' bound multipliers close the stationarity equation:
-    # P x + q + J' y_c + y_x = 0
-    grad = np.empty(n)
-    for j in range(n):
-        s = q[j]
-        for i in range(n):
-            s += Ps[j, i] * x_out[i]
-        for i in range(m):
-            s += J[i, j] * y_out[i]
-        grad[j] = s
+    # the fixed variables' bound multipliers close the stationarity
+    # equation P x + q + J' y_c + y_x = 0
     for j in range(n):
         if side[m + j] != 0:
-            y_out[m + j] = -grad[j]
-            grad[j] = 0.0
-    # the test
+            s = q[j]
+            for i in range(n):
+                s += Ps[j, i] * x_out[i]
+            for i in range(m):
+                s += J[i, j] * y_out[i]
+            y_out[m + j] = -s
+    return True
+
+
+@njit(cache=True)
+def _kkt_holds(Ps, q, J, l, u, side, x, y, tol):
+    """The QP's optimality conditions at ``(x, y)`` to ``tol`` (see
+    active_set_solve)."""
+    m, n = J.shape
     q_scale = 0.0
     for j in range(n):
         q_scale = max(q_scale, abs(q[j]))
     for j in range(n):
-        if abs(grad[j]) > tol * (1.0 + q_scale):
+        s = q[j] + y[m + j]
+        for i in range(n):
+            s += Ps[j, i] * x[i]
+        for i in range(m):
+            s += J[i, j] * y[i]
+        if abs(s) > tol * (1.0 + q_scale):
             return False
     y_scale = 0.0
     for i in range(m + n):
-        y_scale = max(y_scale, abs(y_out[i]))
+        y_scale = max(y_scale, abs(y[i]))
     y_tol = tol * (1.0 + y_scale)
     for i in range(m + n):
-        a = x_out[i - m] if i >= m else 0.0
+        a = x[i - m] if i >= m else 0.0
         if i < m:
             for j in range(n):
-                a += J[i, j] * x_out[j]
+                a += J[i, j] * x[j]
         if a < l[i] - tol * (1.0 + abs(l[i])) or a > u[i] + tol * (1.0 + abs(u[i])):
             return False
-        if side[i] == -1 and y_out[i] > y_tol:
+        if side[i] == -1 and y[i] > y_tol:
             return False
-        if side[i] == 1 and y_out[i] < -y_tol:
+        if side[i] == 1 and y[i] < -y_tol:
             return False
     return True
+
+
+@njit(cache=True)
+def active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x, y, tol, max_updates,
+                     x_out, y_out):
+    """Solve the QP on the active set of the ADMM pair ``(x, y)``; test it.
+
+    Parameters
+    ----------
+    P : ndarray, shape (n, n)
+        The QP Hessian; only its upper triangle is read (as OSQP does).
+    q : ndarray, shape (n,)
+    jd, jac_rows, jac_cols : ndarray, shape (nnz,)
+        The values of ``J`` and their (row, column) indices.
+    l, u : ndarray, shape (m + n,)
+        Row bounds in OSQP's order; infinite where a row is one-sided.
+    x, y : ndarray, shapes (n,) and (m + n,)
+        The ADMM pair the active set is read from.
+    tol : float
+        Tolerance of the optimality test: primal violation ``<= tol (1 +
+        |bound|)``, stationarity ``<= tol (1 + max|q|)``, an active row's
+        multiplier on the wrong side ``<= tol (1 + max|y|)``.
+    max_updates : int
+        When a solution fails the test, the same rule read off it gives the
+        next active set (a primal-dual active-set step: violated rows join,
+        rows whose multiplier has the wrong sign leave); at most this many
+        times.
+    x_out, y_out : ndarray, shapes (n,) and (m + n,)
+        Receive the solution (written also when the test fails).
+
+    Returns
+    -------
+    bool
+        True if ``(x_out, y_out)`` passed the test: it is the QP's solution.
+    """
+    n = q.size
+    m = l.size - n
+    J = np.zeros((m, n))
+    for k in range(jd.size):
+        J[jac_rows[k], jac_cols[k]] = jd[k]
+    Ps = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            Ps[i, j] = P[i, j]
+            Ps[j, i] = P[i, j]
+    side = np.zeros(m + n, dtype=np.int64)
+    target = np.zeros(m + n)
+    _classify(J, l, u, x, y, side, target)
+    for update in range(max_updates + 1):
+        if not _equality_qp(Ps, q, J, side, target, x_out, y_out):
+            return False
+        if _kkt_holds(Ps, q, J, l, u, side, x_out, y_out, tol):
+            return True
+        if update == max_updates or not _classify(J, l, u, x_out, y_out, side, target):
+            return False
+    return False

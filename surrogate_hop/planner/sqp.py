@@ -57,8 +57,9 @@ With ``coarse_eps`` (the planner's setting), ADMM first stops at that
 coarser accuracy, without OSQP's polishing, and :mod:`.qpcheck` solves the
 QP on the active set read off the ADMM point, keeping the result only if it
 passes the QP's optimality test (feasibility, stationarity, the signs of
-the active rows' multipliers) to :data:`ACTIVE_SET_TOL`. A result that
-fails sends ADMM on from where it stopped, to the accuracy of
+the active rows' multipliers) to :data:`ACTIVE_SET_TOL`; a result that
+fails gives the next active set, up to :data:`ACTIVE_SET_UPDATES` times.
+One that still fails sends ADMM on from where it stopped, to the accuracy of
 ``osqp_settings``. Both the ordinary and the restoration QPs are solved
 this way. (OSQP's own polish is no such test: it reports success whenever
 it improves on the ADMM residuals, which a wrong active set can do; taking
@@ -277,6 +278,12 @@ FIXED_RHO = 1.0
 # solve (``coarse_eps``, see qpcheck): tighter than the ADMM accuracy it
 # replaces, loose enough for the round-off of a dense solve.
 ACTIVE_SET_TOL = 1e-7
+# Primal-dual active-set steps after the first active set fails its test
+# (qpcheck). On 12 benchmark runs (seeds 0-3): 0, 1, 3, 8 and 20 steps left
+# 1,562, 1,041, 738, 635 and 599 QPs to finish by ADMM (of about 6,300),
+# for 1.12, 1.04, 0.86, 0.83 and 0.83 million ADMM iterations; the
+# restoration QPs, nearly singular, gain most.
+ACTIVE_SET_UPDATES = 8
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
 # The QP of an iteration: the ordinary one; the restoration QP, when that is
 # infeasible; the held QP, when the restoration step cannot lower the merit.
@@ -840,7 +847,8 @@ class SQPSolver:
             if status == _QP_SOLVED:
                 p, y = np.empty(self.n), np.empty(self.m + self.n)
                 if active_set_solve(P, self._q, jd, self._jac_rows, self._jac_cols,
-                                    self._l, self._u, res.x, res.y, ACTIVE_SET_TOL, p, y):
+                                    self._l, self._u, res.x, res.y, ACTIVE_SET_TOL,
+                                    ACTIVE_SET_UPDATES, p, y):
                     self.active_set_solves += 1
                     return status, p, y
             if status != _QP_MAX_ITER:

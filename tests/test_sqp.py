@@ -491,6 +491,35 @@ def _slow_restoration_problem():
     return DenseProblem(1, 1, fun, xl=[0.0], xu=[20.0], cl=[1e6], cu=[1e6])
 
 
+def test_restoration_follows_restoration_while_the_linearisation_is_inconsistent(monkeypatch):
+    # The restoration steps of this problem are predicted to leave most of
+    # the violation until x0 nears ln 1e6 - 3, where the linearisation can
+    # meet the constraint: until then the next iteration goes straight to
+    # the restoration QP, with no ordinary QP that OSQP finds infeasible.
+    ordinary = []
+    real = SQPSolver._solve_qp
+
+    def counted(self, *args, **kwargs):
+        ordinary.append(1)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(SQPSolver, "_solve_qp", counted)
+    res = SQPSolver(_slow_restoration_problem(), max_iter=200).solve(np.zeros(1))
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x[0], np.log(1e6), rtol=1e-8)
+    skipping, iterations = len(ordinary), res.iterations
+    assert skipping <= iterations / 2
+    # without the rule every iteration starts with an ordinary QP, for the
+    # same iterates
+    ordinary.clear()
+    monkeypatch.setattr(sqp, "RESTORE_AGAIN", np.inf)
+    full = SQPSolver(_slow_restoration_problem(), max_iter=200).solve(np.zeros(1))
+    assert full.success and full.iterations == iterations
+    np.testing.assert_allclose(full.x, res.x, rtol=1e-12)
+    assert len(ordinary) >= iterations >= 2 * skipping
+    assert full.qp_iterations > res.qp_iterations
+
+
 def test_stalled_restoration_stops_early():
     x0 = np.zeros(1)
     stopped = SQPSolver(_slow_restoration_problem(), max_iter=200,

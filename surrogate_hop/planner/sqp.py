@@ -88,8 +88,12 @@ OSQP outcomes are handled as follows:
   the bound each should meet) and ``S`` the satisfied inequality rows, which
   stay satisfied to first order. ``p = 0`` is feasible, so this QP always has
   a solution, and it removes as much of the violation as the linearisation
-  allows, in one step. It is judged by the same l1 merit line search, keeps
-  the multipliers, and the next iteration tries the ordinary QP again. If
+  allows, in one step. It is judged by the same l1 merit line search and
+  keeps the multipliers. The next iteration tries the ordinary QP again if
+  the step's linear model removed the violation (to :data:`RESTORE_AGAIN`
+  of it); if not, the linearisation was far from consistent, and will
+  likely be so at the next point too, so the next iteration starts with
+  the restoration QP. If
   the merit cannot be lowered along it, the status is ``"infeasible"``: the
   point is (locally) a stationary point of the violation. If the step
   removes (next to) none of the violation in the linear model (its
@@ -324,6 +328,17 @@ STALL_FRACTION = 0.1
 # A restoration step predicted to remove less than this fraction of the
 # violation finds its linearisation stationary (the held QP follows).
 RESTORATION_STATIONARY = 1e-6
+# After a restoration step whose linear model left more than this fraction
+# of the violation, the next iteration skips the ordinary QP (a QP that
+# OSQP would most likely have to certify infeasible) and starts with the
+# restoration QP. On the 30 terrains of seeds 0-9, side by side, twice
+# with the cores swapped: ADMM iterations -27 %, SQP iterations +1.7 %,
+# replan median -8 % and -16 %, p99 71 -> 57 and 72 -> 55 ms, one run's
+# MCOT moved (stones:3, +1 %); 1e-3 did as well (ADMM -31 %), 0.1 less
+# (on 12 runs: ADMM -19 %, against -23 % for 0.01). (Tried before the
+# coarse ADMM and active-set solves made restoration QPs cheaper, it saved
+# ADMM iterations but no time.)
+RESTORE_AGAIN = 0.01
 STALL_ITERATIONS = 2
 # A multi-start solve whose steps lower the l1 merit by at most
 # FLAT_MERIT (relative) in STALL_ITERATIONS consecutive iterations stops
@@ -1140,6 +1155,7 @@ class SQPSolver:
         tol_step = self.tol_step
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
         flat = 0      # consecutive steps that left the merit where it was
+        restore_next = False   # start the next iteration with the restoration QP
         while status is None:
             if iterations == self.max_iter:
                 status = "max_iter"
@@ -1151,7 +1167,7 @@ class SQPSolver:
                 status = "abandoned"
                 break
             iterations += 1
-            stage = _ORDINARY
+            stage = _RESTORE if restore_next else _ORDINARY
             recoveries = 0
             matrices = True
             if self.hessian_mode == "exact":
@@ -1247,6 +1263,7 @@ class SQPSolver:
                 break
 
             viol_before = viol
+            restore_next = restoring and viol_model > RESTORE_AGAIN * viol_before
             alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
             stalled = (stalled + 1 if restoring and
                        viol_model > (1.0 - STALL_FRACTION) * viol_before else 0)

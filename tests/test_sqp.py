@@ -607,6 +607,64 @@ def test_an_active_set_that_fails_its_test_goes_back_to_admm(monkeypatch):
     assert solver.active_set_solves == 0
 
 
+def test_active_set_first_skips_osqp_near_the_solution():
+    """From the warm start's active set (the last QP's), the QPs near the
+    solution are solved without OSQP: the same optimum, fewer OSQP solves."""
+    calls = {}
+    results = {}
+    for first in (False, True):
+        solver = SQPSolver(hs071(), coarse_eps=1e-3, active_set_first=first)
+        real = solver.qp.solve
+        calls[first] = []
+
+        def counted(real=real, log=calls[first], **kw):
+            log.append(1)
+            return real(**kw)
+
+        solver.qp.solve = counted
+        results[first] = solver.solve(HS071_START), solver
+    (ref, _), (res, solver) = results[False], results[True]
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    assert solver.warm_active_set_solves >= 2
+    assert len(calls[True]) < len(calls[False])
+
+
+def test_osqp_gets_the_matrices_it_missed(monkeypatch):
+    """A QP solved without OSQP leaves OSQP's P and A behind; the next QP
+    that OSQP solves with the same matrices (matrices=False, as for a
+    second-order correction) must load them first."""
+    x1 = HS071_START.astype(float)
+    x2 = x1 + np.array([0.0, -0.2, 0.1, 0.1])
+    zeros_p, zeros_y = np.zeros(4), np.zeros(6)
+    real = sqp.active_set_solve
+    never = lambda *args: False     # noqa: E731  (the active-set solve fails)
+
+    def qp_at(solver, x, matrices, p_ws, y_ws):
+        f, g, c, jd = solver._evaluate(x)
+        return solver._solve_qp(g, c, jd, x, matrices, p_ws, y_ws)
+
+    solvers = []
+    for _ in range(2):
+        solver = SQPSolver(hs071(), coarse_eps=1e-3, active_set_first=True)
+        solver._read_bounds()
+        solver._n_eval = solver._n_qp_iter = 0      # as solve() sets them
+        solvers.append(solver)
+    reference, solver = solvers
+    monkeypatch.setattr(sqp, "active_set_solve", never)
+    code, p_ref, y_ref = qp_at(reference, x2, True, zeros_p, zeros_y)
+    assert code == sqp._QP_OK
+    qp_at(solver, x1, True, zeros_p, zeros_y)          # OSQP now holds x1's QP
+    monkeypatch.setattr(sqp, "active_set_solve", real)
+    code, p, _ = qp_at(solver, x2, True, p_ref, y_ref)  # x2's, without OSQP
+    assert code == sqp._QP_OK and solver.warm_active_set_solves == 1
+    np.testing.assert_allclose(p, p_ref, atol=1e-5)
+    monkeypatch.setattr(sqp, "active_set_solve", never)
+    code, p_osqp, _ = qp_at(solver, x2, False, zeros_p, zeros_y)
+    assert code == sqp._QP_OK
+    np.testing.assert_allclose(p_osqp, p_ref, atol=1e-5)
+
+
 class MaratosProblem(DenseProblem):
     """Nocedal & Wright, Example 15.4: min 2 (x0^2 + x1^2 - 1) - x0 on the
     unit circle; solution (1, 0), multiplier 3/2. From a point on the

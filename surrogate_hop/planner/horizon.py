@@ -37,6 +37,10 @@ QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing ref
 # median -26 %, all 30 arrive, mean MCOT +0.3 % (7 runs moved; stairs:3
 # and stairs:9 +6 %, stones:2 -2.7 %). 1e-2 and 1e-4 cut fewer ADMM
 # iterations (on nine runs, in a prototype: -21 % and -11 %, against -30 %).
+# Before OSQP, each QP first tries the active-set solve on its warm start's
+# active set (sqp.py, active_set_first): on seeds 0-9, twice side by side
+# with the cores swapped, replan median -18 % and -10 %, ADMM iterations
+# -24 %, one run's MCOT moved (stones:3 -0.9 %).
 QP_COARSE_EPS = 1e-3
 SQP_TOL_FEAS = 1e-9
 # A receding plan is free at its far end, and energy per distance falls as the
@@ -136,7 +140,8 @@ class HorizonPlanner:
                                                  tol_feas=SQP_TOL_FEAS, hessian=SQP_HESSIAN,
                                                  abandon=abandon, stall_iterations=stall,
                                                  osqp_settings=QP_SETTINGS,
-                                                 coarse_eps=QP_COARSE_EPS))
+                                                 coarse_eps=QP_COARSE_EPS,
+                                                 active_set_first=True))
         return self._solvers[key]
 
     def problems(self, z0, view, length, goal):

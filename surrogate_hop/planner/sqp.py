@@ -61,7 +61,10 @@ the active rows' multipliers) to :data:`ACTIVE_SET_TOL`; a result that
 fails gives the next active set, up to :data:`ACTIVE_SET_UPDATES` times.
 One that still fails sends ADMM on from where it stopped, to the accuracy of
 ``osqp_settings``. Both the ordinary and the restoration QPs are solved
-this way. (OSQP's own polish is no such test: it reports success whenever
+this way. With ``active_set_first`` (the planner's setting too), the
+active-set solve is first tried on the active set of the QP's warm start,
+that is the last QP's; if its result passes, OSQP is not called at all.
+(OSQP's own polish is no such test: it reports success whenever
 it improves on the ADMM residuals, which a wrong active set can do; taking
 its word at 1e-3 put feet in ditches on four of nine benchmark runs.)
 
@@ -532,6 +535,11 @@ class SQPSolver:
         kept only if it passes the QP's optimality test (:mod:`.qpcheck`);
         otherwise ADMM goes on to the accuracy of ``osqp_settings``.
         Default: no coarse solve.
+    active_set_first : bool, optional
+        Before OSQP, try the active-set solve on the active set of the QP's
+        warm start, kept only if it passes the same test. The warm start
+        carries the last QP's multipliers, so that active set is the last
+        QP's, which near a solution stays right. Default False.
 
     Attributes
     ----------
@@ -544,8 +552,10 @@ class SQPSolver:
     fixed_rho_solves : int
         QPs handed on to it, over the solver's life.
     active_set_solves : int
-        QPs finished by the active-set solve (``coarse_eps``), over the
-        solver's life.
+        QPs finished by the active-set solve (``coarse_eps``,
+        ``active_set_first``), over the solver's life.
+    warm_active_set_solves : int
+        Those of them solved from the warm start, without OSQP.
     P_nnz, A_nnz : int
         Fixed number of stored entries of the QP matrices ``P`` and ``A``.
     max_iter, abandon, stall_iterations
@@ -556,7 +566,7 @@ class SQPSolver:
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
                  hessian="bfgs", abandon=None, stall_iterations=None,
-                 coarse_eps=None):
+                 coarse_eps=None, active_set_first=False):
         n, m = int(problem.n), int(problem.m)
         if hessian not in ("bfgs", "exact"):
             raise SurrogateHopError(f"hessian must be 'bfgs' or 'exact', got {hessian!r}")
@@ -571,6 +581,9 @@ class SQPSolver:
             raise SurrogateHopError(f"coarse_eps must be a positive number or None, got {coarse_eps}")
         self.coarse_eps = None if coarse_eps is None else float(coarse_eps)
         self.active_set_solves = 0   # QPs finished by the active-set solve
+        self.active_set_first = bool(active_set_first)
+        self.warm_active_set_solves = 0   # ... on the warm start's active set
+        self._qp_stale = False   # OSQP's P and A lag behind the data arrays
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
             raise SurrogateHopError(
@@ -821,11 +834,7 @@ class SQPSolver:
             np.maximum(uc, 0.0, out=uc)
         # The pattern is frozen at setup: the data arrays must match it.
         assert self._Px.size == self.P_nnz and self._Ax.size == self.A_nnz
-        if matrices:
-            self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=l, u=u)
-        else:
-            self.qp.update(q=self._q, l=l, u=u)
-        status, p, y = self._osqp_solve(p_ws, y_ws, self._B, jd)
+        status, p, y = self._osqp_solve(p_ws, y_ws, self._B, jd, matrices=matrices)
         if status == _QP_MAX_ITER and not hold:
             # neither instance solved it: taken as inconsistent (see the
             # comment at ADAPTIVE_RHO_ITER)
@@ -838,10 +847,16 @@ class SQPSolver:
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
-    def _osqp_solve(self, p_ws, y_ws, P, jd, polish=True):
-        """Solve the QP loaded into ``self.qp`` from ``(p_ws, y_ws)``; returns
-        ``(status, p, y)``, OSQP's status value and copies of its pair.
+    def _osqp_solve(self, p_ws, y_ws, P, jd, polish=True, matrices=True):
+        """Solve the QP in the data arrays (``_Px``, ``_Ax``, ``_q``, ``_l``,
+        ``_u``; ``P`` and ``jd`` the same matrices, dense and as Jacobian
+        values) from ``(p_ws, y_ws)``; returns ``(status, p, y)``, OSQP's
+        status value and copies of its pair. ``matrices=False``: ``P`` and
+        ``A`` are those of the last QP.
 
+        With ``active_set_first``, the active-set solve of :mod:`.qpcheck`
+        is tried first on the active set of ``(p_ws, y_ws)``; if it passes,
+        OSQP is not called (and loads the matrices when it is next needed).
         With ``coarse_eps`` set, ADMM first stops at that accuracy and the
         active-set solve of :mod:`.qpcheck` (on the dense ``P`` and the
         Jacobian values ``jd`` of the loaded QP) finishes the QP if its
@@ -851,6 +866,20 @@ class SQPSolver:
         (:data:`ADAPTIVE_RHO_ITER`). ``polish=False`` skips OSQP's polishing.
         """
         qp = self.qp
+        if self.active_set_first:
+            p, y = np.empty(self.n), np.empty(self.m + self.n)
+            if active_set_solve(P, self._q, jd, self._jac_rows, self._jac_cols,
+                                self._l, self._u, p_ws, y_ws, ACTIVE_SET_TOL,
+                                ACTIVE_SET_UPDATES, p, y):
+                self.active_set_solves += 1
+                self.warm_active_set_solves += 1
+                self._qp_stale |= matrices
+                return _QP_SOLVED, p, y
+        if matrices or self._qp_stale:
+            qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
+            self._qp_stale = False
+        else:
+            qp.update(q=self._q, l=self._l, u=self._u)
         status = None
         if self.coarse_eps is not None:
             qp.warm_start(x=p_ws, y=y_ws)
@@ -921,7 +950,6 @@ class SQPSolver:
         np.dot(Jv.T, r, out=self._q)
         lc[rows] = -np.inf
         uc[rows] = np.inf
-        self.qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
         status, p, _ = self._osqp_solve(p_ws, y_ws, P, jd, polish=False)

@@ -700,7 +700,7 @@ def test_second_order_correction_only_after_a_solved_qp(monkeypatch):
     the step is only a direction, and its correction is not tried. From
     this start, with the right multiplier, the first full step is the one
     the merit rejects."""
-    real = SQPSolver._osqp_solve
+    real = SQPSolver._solve_qp_data
     solved = int(osqp.SolverStatus.OSQP_SOLVED)
     inaccurate = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
     tried = []
@@ -715,13 +715,13 @@ def test_second_order_correction_only_after_a_solved_qp(monkeypatch):
         tried.append(1)
         return real_soc(self, *args, **kwargs)
 
-    monkeypatch.setattr(SQPSolver, "_osqp_solve", unfinished)
+    monkeypatch.setattr(SQPSolver, "_solve_qp_data", unfinished)
     monkeypatch.setattr(SQPSolver, "_second_order_correction", counted)
     res = SQPSolver(MaratosProblem(), hessian="exact", max_iter=10).solve(MARATOS_START,
                                                                          MARATOS_Y0)
     assert res.iterations > 1 and not tried
     # with the statuses as they are, that step is corrected
-    monkeypatch.setattr(SQPSolver, "_osqp_solve", real)
+    monkeypatch.setattr(SQPSolver, "_solve_qp_data", real)
     SQPSolver(MaratosProblem(), hessian="exact", max_iter=10).solve(MARATOS_START, MARATOS_Y0)
     assert tried
 

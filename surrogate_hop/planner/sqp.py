@@ -51,7 +51,7 @@ not matter.  The QP is warm-started from the part of the previous step not
 yet taken, ``(1 - alpha) p``, and the previous QP multipliers.  A QP on
 which OSQP's adaptive rho runs out of :data:`ADAPTIVE_RHO_ITER` iterations
 is solved again from the same start by a second instance with rho fixed
-(``_osqp_solve``; the constant's comment says why).
+(``_solve_qp_data``; the constant's comment says why).
 
 With ``coarse_eps`` (the planner's setting), ADMM first stops at that
 coarser accuracy, without OSQP's polishing, and :mod:`.qpcheck` solves the
@@ -577,9 +577,16 @@ class SQPSolver:
         self.second_order_correction = True
         self.soc_accepted = 0   # second-order corrections that were taken
         self.stall_iterations = stall_iterations
-        if coarse_eps is not None and not (math.isfinite(coarse_eps) and coarse_eps > 0):
-            raise SurrogateHopError(f"coarse_eps must be a positive number or None, got {coarse_eps}")
-        self.coarse_eps = None if coarse_eps is None else float(coarse_eps)
+        if coarse_eps is not None:
+            try:
+                eps = float(coarse_eps)
+            except (TypeError, ValueError):
+                eps = math.nan
+            if not (math.isfinite(eps) and eps > 0):
+                raise SurrogateHopError(
+                    f"coarse_eps must be a positive number or None, got {coarse_eps!r}")
+            coarse_eps = eps
+        self.coarse_eps = coarse_eps
         self.active_set_solves = 0   # QPs finished by the active-set solve
         self.active_set_first = bool(active_set_first)
         self.warm_active_set_solves = 0   # ... on the warm start's active set
@@ -697,7 +704,7 @@ class SQPSolver:
             adaptive = min(ADAPTIVE_RHO_ITER, total) if settings.get("adaptive_rho") else total
             # with coarse_eps the instance is kept at that accuracy between
             # QPs, without polishing; the fine settings are set only for a QP
-            # that ADMM has to finish (_osqp_solve)
+            # that ADMM has to finish (_solve_qp_data)
             coarse = ({} if self.coarse_eps is None else
                       dict(eps_abs=self.coarse_eps, eps_rel=self.coarse_eps, polishing=False))
             self.qp.setup(P, self._q, A, np.full(m + n, -1.0),
@@ -834,7 +841,7 @@ class SQPSolver:
             np.maximum(uc, 0.0, out=uc)
         # The pattern is frozen at setup: the data arrays must match it.
         assert self._Px.size == self.P_nnz and self._Ax.size == self.A_nnz
-        status, p, y = self._osqp_solve(p_ws, y_ws, self._B, jd, matrices=matrices)
+        status, p, y = self._solve_qp_data(p_ws, y_ws, self._B, jd, matrices=matrices)
         if status == _QP_MAX_ITER and not hold:
             # neither instance solved it: taken as inconsistent (see the
             # comment at ADAPTIVE_RHO_ITER)
@@ -847,22 +854,21 @@ class SQPSolver:
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
-    def _osqp_solve(self, p_ws, y_ws, P, jd, polish=True, matrices=True):
+    def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True):
         """Solve the QP in the data arrays (``_Px``, ``_Ax``, ``_q``, ``_l``,
         ``_u``; ``P`` and ``jd`` the same matrices, dense and as Jacobian
         values) from ``(p_ws, y_ws)``; returns ``(status, p, y)``, OSQP's
         status value and copies of its pair. ``matrices=False``: ``P`` and
         ``A`` are those of the last QP.
 
-        With ``active_set_first``, the active-set solve of :mod:`.qpcheck`
-        is tried first on the active set of ``(p_ws, y_ws)``; if it passes,
-        OSQP is not called (and loads the matrices when it is next needed).
-        With ``coarse_eps`` set, ADMM first stops at that accuracy and the
-        active-set solve of :mod:`.qpcheck` (on the dense ``P`` and the
-        Jacobian values ``jd`` of the loaded QP) finishes the QP if its
-        result passes the QP's optimality test; if not, ADMM goes on from
-        where it stopped, to the full accuracy. If adaptive rho runs out of
-        iterations, the QP is solved again with rho fixed
+        With ``active_set_first``, the active-set solve (:mod:`.qpcheck`)
+        is tried first on the active set of ``(p_ws, y_ws)``; if its result
+        passes the QP's optimality test, OSQP is not called (it loads the
+        matrices it missed when it is next needed). With ``coarse_eps`` set,
+        ADMM first stops at that accuracy and the active-set solve, from the
+        ADMM pair, finishes the QP if its result passes; if not, ADMM goes
+        on from where it stopped, to the full accuracy. If adaptive rho runs
+        out of iterations, the QP is solved again with rho fixed
         (:data:`ADAPTIVE_RHO_ITER`). ``polish=False`` skips OSQP's polishing.
         """
         qp = self.qp
@@ -952,7 +958,7 @@ class SQPSolver:
         uc[rows] = np.inf
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
-        status, p, _ = self._osqp_solve(p_ws, y_ws, P, jd, polish=False)
+        status, p, _ = self._solve_qp_data(p_ws, y_ws, P, jd, polish=False)
         self._qp_solved = False     # no multipliers of the NLP in this QP
         if status in _QP_USABLE:
             if math.isfinite(float(p.dot(p))):

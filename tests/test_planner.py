@@ -195,10 +195,11 @@ def test_flat_run_with_exact_planner(model):
     # energy bookkeeping: the record's energy is the sum of the steps'
     assert rec["energy"] == pytest.approx(sum(s["energy"] for s in rec["steps"]))
     assert rec["mcot"] == pytest.approx(rec["energy"] / rec["distance"])
-    # work counters: every SQP iteration solves a QP of one ADMM iteration
-    # or more, and every executed step comes from a replan that solved a start
+    # work counters: every executed step comes from a replan that solved a
+    # start, in SQP iterations, some of whose QPs needed ADMM (a QP solved
+    # on its warm start's active set takes none)
     c = rec["counters"]
-    assert c["admm_iterations"] >= c["sqp_iterations"] > 0
+    assert c["sqp_iterations"] > 0 and c["admm_iterations"] > 0
     assert c["solves"] >= len(rec["steps"])
 
 
@@ -256,9 +257,17 @@ def assert_arrived_safely(res, terr):
 
 @pytest.mark.parametrize("kind", ["stones", "stairs", "mixed"])
 def test_surrogate_planner_arrives_on_several_seeds(kind):
+    admm = sqp_iterations = 0
     for seed in (1, 2):
         terr = Terrain.generate(kind, seed=seed)
-        assert_arrived_safely(run(terr, planner="surrogate"), terr)
+        res = run(terr, planner="surrogate")
+        assert_arrived_safely(res, terr)
+        admm += res.counters["admm_iterations"]
+        sqp_iterations += res.counters["sqp_iterations"]
+    # A budget, not a timing: the active-set solves (planner/qpcheck.py)
+    # finish most QPs after few ADMM iterations or none. These runs take
+    # 85-150 per SQP iteration; before them, 350-490.
+    assert admm <= 250 * sqp_iterations
 
 
 def test_preview_of_six_crosses_stepping_stones_seed_9():

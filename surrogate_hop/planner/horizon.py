@@ -37,11 +37,13 @@ QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing ref
 # median -26 %, all 30 arrive, mean MCOT +0.3 % (7 runs moved; stairs:3
 # and stairs:9 +6 %, stones:2 -2.7 %). 1e-2 and 1e-4 cut fewer ADMM
 # iterations (on nine runs, in a prototype: -21 % and -11 %, against -30 %).
+QP_COARSE_EPS = 1e-3
 # Before OSQP, each QP first tries the active-set solve on its warm start's
 # active set (sqp.py, active_set_first): on seeds 0-9, twice side by side
 # with the cores swapped, replan median -18 % and -10 %, ADMM iterations
-# -24 %, one run's MCOT moved (stones:3 -0.9 %).
-QP_COARSE_EPS = 1e-3
+# -24 %, one run's MCOT moved (stones:3 -0.9 %). (The baseline's solves,
+# N about 15, keep plain OSQP: a dense active-set solve grows as n^3.)
+QP_ACTIVE_SET_FIRST = True
 SQP_TOL_FEAS = 1e-9
 # A receding plan is free at its far end, and energy per distance falls as the
 # hopper goes faster and lower, so unconstrained previews drift step after step
@@ -141,7 +143,7 @@ class HorizonPlanner:
                                                  abandon=abandon, stall_iterations=stall,
                                                  osqp_settings=QP_SETTINGS,
                                                  coarse_eps=QP_COARSE_EPS,
-                                                 active_set_first=True))
+                                                 active_set_first=QP_ACTIVE_SET_FIRST))
         return self._solvers[key]
 
     def problems(self, z0, view, length, goal):

@@ -60,13 +60,13 @@ passes the QP's optimality test (feasibility, stationarity, the signs of
 the active rows' multipliers) to :data:`ACTIVE_SET_TOL`; a result that
 fails gives the next active set, up to :data:`ACTIVE_SET_UPDATES` times.
 One that still fails sends ADMM on from where it stopped, to the accuracy of
-``osqp_settings``. Both the ordinary and the restoration QPs are solved
-this way. With ``active_set_first`` (the planner's setting too), the
+``osqp_settings``. (OSQP's own polish is no such test: it reports success
+whenever it improves on the ADMM residuals, which a wrong active set can
+do; taking its word at 1e-3 put feet in ditches on four of nine benchmark
+runs.) With ``active_set_first`` (the planner's setting too), the
 active-set solve is first tried on the active set of the QP's warm start,
 that is the last QP's; if its result passes, OSQP is not called at all.
-(OSQP's own polish is no such test: it reports success whenever
-it improves on the ADMM residuals, which a wrong active set can do; taking
-its word at 1e-3 put feet in ditches on four of nine benchmark runs.)
+Both the ordinary and the restoration QPs are solved this way.
 
 OSQP outcomes are handled as follows:
 
@@ -281,12 +281,13 @@ _QP_MAX_ITER = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 # they are what is left once restoration has failed.
 ADAPTIVE_RHO_ITER = 1000
 FIXED_RHO = 1.0
-# Optimality tolerance of the active-set solve that finishes a coarse ADMM
-# solve (``coarse_eps``, see qpcheck): tighter than the ADMM accuracy it
+# Optimality tolerance of the active-set solve (``coarse_eps`` and
+# ``active_set_first``, see qpcheck): tighter than the ADMM accuracy it
 # replaces, loose enough for the round-off of a dense solve.
 ACTIVE_SET_TOL = 1e-7
 # Primal-dual active-set steps after the first active set fails its test
-# (qpcheck). On 12 benchmark runs (seeds 0-3): 0, 1, 3, 8 and 20 steps left
+# (qpcheck). On 12 benchmark runs (seeds 0-3; with coarse_eps, before
+# active_set_first and RESTORE_AGAIN): 0, 1, 3, 8 and 20 steps left
 # 1,562, 1,041, 738, 635 and 599 QPs to finish by ADMM (of about 6,300),
 # for 1.12, 1.04, 0.86, 0.83 and 0.83 million ADMM iterations; the
 # restoration QPs, nearly singular, gain most.

@@ -1,4 +1,4 @@
-"""Tests of the active-set solve that finishes a coarse ADMM solve.
+"""Tests of the active-set solve of a QP from a primal-dual guess (qpcheck).
 
 References: QPs built from a chosen primal-dual solution (so the KKT
 conditions hold by construction), and OSQP itself at high accuracy.

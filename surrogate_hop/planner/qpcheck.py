@@ -1,4 +1,4 @@
-r"""An active-set solve of a QP from a coarse ADMM point, and its KKT test.
+r"""An active-set solve of a QP from a primal-dual guess, and its KKT test.
 
 The SQP's QPs (:mod:`.sqp`) are
 
@@ -9,21 +9,24 @@ The SQP's QPs (:mod:`.sqp`) are
 
 in OSQP's row order (the ``m`` constraint rows, then one row per variable)
 and sign convention (``y_i > 0``: the upper bound of row ``i`` is active,
-``y_i < 0``: the lower one). OSQP's ADMM needs several times more
-iterations to reach 1e-5 than 1e-3, yet at 1e-3 it has usually found the
-active set. So :class:`~.sqp.SQPSolver` (``coarse_eps``) stops ADMM early and
-calls :func:`active_set_solve`: it reads the active set off the ADMM pair
-with OSQP's polishing rule, solves the equality-constrained QP on it
-densely, and accepts the result only if it satisfies the QP's optimality
-conditions to ``tol``: primal feasibility of every row, stationarity, and
-the sign of every active row's multiplier. A wrong active set fails one of
-them; the same rule read off the failed solution then gives the next
-active set (violated rows join it, rows whose multiplier has the wrong sign
-leave: a primal-dual active-set step, as in Hintermueller, Ito and Kunisch,
-SIAM J. Optim. 13, 2002), a few times, and if none passes, the SQP finishes
-ADMM at full accuracy. (OSQP's own polish
-reports success whenever it improves on the ADMM residuals, which a wrong
-active set can do.)
+``y_i < 0``: the lower one). :func:`active_set_solve` reads an active set
+off a primal-dual pair with OSQP's polishing rule, solves the
+equality-constrained QP on it densely, and accepts the result only if it
+satisfies the QP's optimality conditions to ``tol``: primal feasibility of
+every row, stationarity, and the sign of every active row's multiplier. A
+wrong active set fails one of them; the same rule read off the failed
+solution then gives the next active set (violated rows join it, rows whose
+multiplier has the wrong sign leave: a primal-dual active-set step, as in
+Hintermueller, Ito and Kunisch, SIAM J. Optim. 13, 2002), a few times.
+
+:class:`~.sqp.SQPSolver` calls it twice per QP at most: on the QP's warm
+start, which carries the last QP's multipliers (``active_set_first``), and,
+if that fails, on OSQP's ADMM pair stopped at a coarse accuracy
+(``coarse_eps``): ADMM needs several times more iterations to reach 1e-5
+than 1e-3, yet at 1e-3 it has usually found the active set. If neither
+passes, ADMM goes on to full accuracy. (OSQP's own polish reports success
+whenever it improves on the ADMM residuals, which a wrong active set can
+do.)
 
 The problems here are small and dense (``n`` up to about 110), so the
 reduced KKT system is solved by Gaussian elimination with partial pivoting

@@ -205,6 +205,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import osqp
+from numba import njit
 from scipy import sparse
 
 from ..errors import SurrogateHopError
@@ -426,6 +427,39 @@ class SQPProblem(Protocol):
             outputs, so ``evaluate`` may reuse its output buffers.
         """
         ...
+
+
+@njit(cache=True)
+def _convexify(H, jd, jac_rows, jac_cols, eq_mask, rho, curvature_floor, B):
+    """The Newton Hessian of ``SQPSolver._set_exact_hessian``, into ``B``.
+
+    ``(H + H')/2 + rho J_E' J_E`` (J_E the rows of ``eq_mask``; rho grows
+    tenfold from the given value until the spectrum's least eigenvalue
+    reaches the floor, up to AUGMENT_RHO_MAX), then every eigenvalue's
+    magnitude floored at ``max(EIG_FLOOR max|lambda|, curvature_floor)``.
+    Returns the rho used. (EIG_FLOOR and AUGMENT_RHO_MAX are read when numba
+    compiles the kernel.)
+    """
+    n = H.shape[0]
+    m = eq_mask.size
+    J = np.zeros((m, n))
+    for k in range(jd.size):
+        if eq_mask[jac_rows[k]]:
+            J[jac_rows[k], jac_cols[k]] = jd[k]
+    JtJ = J.T @ J
+    Hs = 0.5 * (H + H.T)
+    has_eq = eq_mask.any()
+    while True:
+        Ht = Hs + rho * JtJ if has_eq else Hs
+        lam, V = np.linalg.eigh(Ht)
+        floor = max(EIG_FLOOR * np.max(np.abs(lam)), curvature_floor)
+        if lam[0] >= floor or not has_eq or rho >= AUGMENT_RHO_MAX:
+            break
+        rho *= 10.0
+    for i in range(n):
+        lam[i] = max(abs(lam[i]), floor)
+    B[...] = (V * lam) @ V.T
+    return rho
 
 
 @dataclass
@@ -1018,26 +1052,13 @@ class SQPSolver:
         30 benchmark terrains the two gave the same iterates. Starting it
         afresh at every solve still cost two extra at each solve's first
         iteration: 23 % of the eigendecompositions, for the same iterates on
-        15 benchmark terrains.)
+        15 benchmark terrains. The work is one numba kernel, ``_convexify``:
+        in numpy the assembly around the eigendecomposition cost two thirds
+        as much again, about 35 us at n = 24.)
         """
-        H = np.asarray(self.problem.hessian(x, y_c), dtype=float)
-        H = 0.5 * (H + H.T)
-        eq = self._eq_rows
-        if eq.size:
-            Jd = self._J_dense
-            Jd[self._jac_rows, self._jac_cols] = jd
-            JtJ = Jd[eq].T @ Jd[eq]
-        rho = self._rho_start
-        while True:
-            Ht = H + rho * JtJ if eq.size else H
-            lam, V = np.linalg.eigh(Ht)
-            floor = max(EIG_FLOOR * float(np.max(np.abs(lam))), self.curvature_floor)
-            if lam[0] >= floor or not eq.size or rho >= AUGMENT_RHO_MAX:
-                break
-            rho *= 10.0
-        self._rho_start = rho
-        lam = np.maximum(np.abs(lam), floor)
-        self._B[...] = (V * lam) @ V.T
+        H = np.ascontiguousarray(self.problem.hessian(x, y_c), dtype=float)
+        self._rho_start = _convexify(H, jd, self._jac_rows, self._jac_cols, self._eq_mask,
+                                     self._rho_start, self.curvature_floor, self._B)
         self._fresh = False
 
     # -- line search and BFGS ------------------------------------------------
@@ -1158,8 +1179,6 @@ class SQPSolver:
         n, m = self.n, self.m
         self._read_bounds()
         self._eq_mask = self._cl == self._cu
-        if self.hessian_mode == "exact":
-            self._eq_rows = np.flatnonzero(self._eq_mask)
         x = np.array(x0, dtype=float).reshape(-1)
         if x.size != n or not math.isfinite(float(x.dot(x))):
             raise SurrogateHopError(f"x0 must be {n} finite numbers")

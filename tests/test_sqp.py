@@ -520,6 +520,27 @@ def test_restoration_follows_restoration_while_the_linearisation_is_inconsistent
     assert full.qp_iterations > res.qp_iterations
 
 
+def test_a_restoration_qp_after_a_restoration_step_starts_from_its_multipliers(monkeypatch):
+    seen = []
+    real = SQPSolver._solve_restoration_qp
+
+    def recording(self, c, jd, x, p_ws, y_ws):
+        seen.append(np.array(y_ws))
+        out = real(self, c, jd, x, p_ws, y_ws)
+        seen.append(np.array(self._y_restore))
+        return out
+
+    monkeypatch.setattr(SQPSolver, "_solve_restoration_qp", recording)
+    res = SQPSolver(_slow_restoration_problem(), max_iter=200).solve(np.zeros(1))
+    assert res.success
+    # pairs (warm start, result) of consecutive restoration QPs: each one
+    # after the first starts from the multipliers the one before returned
+    starts, results = seen[0::2], seen[1::2]
+    assert len(starts) >= 3
+    for k in range(1, len(starts)):
+        np.testing.assert_array_equal(starts[k], results[k - 1])
+
+
 def test_stalled_restoration_stops_early():
     x0 = np.zeros(1)
     stopped = SQPSolver(_slow_restoration_problem(), max_iter=200,

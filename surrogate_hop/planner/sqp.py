@@ -342,7 +342,11 @@ RESTORATION_STATIONARY = 1e-6
 # MCOT moved (stones:3, +1 %); 1e-3 did as well (ADMM -31 %), 0.1 less
 # (on 12 runs: ADMM -19 %, against -23 % for 0.01). (Tried before the
 # coarse ADMM and active-set solves made restoration QPs cheaper, it saved
-# ADMM iterations but no time.)
+# ADMM iterations but no time.) Such a restoration QP is warm-started from
+# the last one's multipliers, not the last ordinary QP's: on seeds 0-9,
+# twice side by side, ADMM iterations -8 %, replan median -13 % and -5 %,
+# two runs' MCOT moved (stairs:7 -4.9 %, to the exact planner's; stones:3
+# +0.5 %).
 RESTORE_AGAIN = 0.01
 STALL_ITERATIONS = 2
 # A multi-start solve whose steps lower the l1 merit by at most
@@ -993,7 +997,8 @@ class SQPSolver:
         uc[rows] = np.inf
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
-        status, p, _ = self._solve_qp_data(p_ws, y_ws, P, jd, polish=False)
+        status, p, y = self._solve_qp_data(p_ws, y_ws, P, jd, polish=False)
+        self._y_restore = y
         self._qp_solved = False     # no multipliers of the NLP in this QP
         if status in _QP_USABLE:
             if math.isfinite(float(p.dot(p))):
@@ -1210,6 +1215,8 @@ class SQPSolver:
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
         flat = 0      # consecutive steps that left the merit where it was
         restore_next = False   # start the next iteration with the restoration QP
+        last_restored = False  # the last accepted step was a restoration step
+        self._y_restore = None  # the last restoration QP's multipliers
         while status is None:
             if iterations == self.max_iter:
                 status = "max_iter"
@@ -1230,7 +1237,12 @@ class SQPSolver:
             while step is None and status is None:
                 restoring = stage == _RESTORE
                 if restoring:
-                    code, p = self._solve_restoration_qp(c, jd, x, p_ws, y_ws)
+                    # after a restoration step, the last restoration QP's
+                    # multipliers, whose active set is likely this one's,
+                    # are the better warm start (see RESTORE_AGAIN)
+                    y_rs = (self._y_restore if last_restored and self._y_restore is not None
+                            else y_ws)
+                    code, p = self._solve_restoration_qp(c, jd, x, p_ws, y_rs)
                     yq = y     # the multipliers stay as they are
                 else:
                     code, p, yq = self._solve_qp(g, c, jd, x, matrices, p_ws, y_ws,
@@ -1318,6 +1330,7 @@ class SQPSolver:
 
             viol_before = viol
             restore_next = restoring and viol_model > RESTORE_AGAIN * viol_before
+            last_restored = restoring
             alpha, x_new, (f_new, g_new, c_new, jd_new), viol = step
             stalled = (stalled + 1 if restoring and
                        viol_model > (1.0 - STALL_FRACTION) * viol_before else 0)

@@ -686,6 +686,32 @@ def test_osqp_gets_the_matrices_it_missed(monkeypatch):
     np.testing.assert_allclose(p_osqp, p_ref, atol=1e-5)
 
 
+def test_short_steps_along_unfinished_qps_stop_a_multi_start(monkeypatch):
+    """Every QP reported "solved inaccurate" and every step cut to 0.5 % of
+    its QP's: a multi-start's solve stops as "stalled" after two such
+    iterations, though the merit still falls; a standalone solve goes on."""
+    real_qp = SQPSolver._solve_qp_data
+    inaccurate = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+
+    def unfinished(self, *args, **kwargs):
+        status, p, y = real_qp(self, *args, **kwargs)
+        return (inaccurate if status == sqp._QP_SOLVED else status), p, y
+
+    real_ls = SQPSolver._line_search
+
+    def short(self, x, p, phi0, slope, mu):
+        out = real_ls(self, x, 0.005 * p, phi0, 0.005 * slope, mu)
+        return None if out is None else (0.005 * out[0],) + tuple(out[1:])
+
+    monkeypatch.setattr(SQPSolver, "_solve_qp_data", unfinished)
+    monkeypatch.setattr(SQPSolver, "_line_search", short)
+    cut = SQPSolver(hs071(), max_iter=30, stall_iterations=sqp.STALL_ITERATIONS).solve(HS071_START)
+    assert cut.status == "stalled" and cut.iterations == sqp.STALL_ITERATIONS
+    full = SQPSolver(hs071(), max_iter=30).solve(HS071_START)
+    assert full.status == "max_iter"
+    assert full.max_violation < cut.max_violation    # it was still moving
+
+
 class MaratosProblem(DenseProblem):
     """Nocedal & Wright, Example 15.4: min 2 (x0^2 + x1^2 - 1) - x0 on the
     unit circle; solution (1, 0), multiplier 3/2. From a point on the

@@ -185,7 +185,9 @@ solve: ``"converged"`` if the point is feasible, ``"infeasible"`` if not
 (a stationary point of the infeasibility).  With ``stall_iterations`` set,
 steps (ordinary or restoration) that leave the merit where it was
 (:data:`FLAT_MERIT`) in that many consecutive iterations end it as
-``"stalled"``, at the point reached.  Otherwise the solve stops with
+``"stalled"``, at the point reached, and so do that many consecutive
+ordinary steps of at most :data:`SHORT_STEP` along the directions of QPs
+that OSQP did not finish.  Otherwise the solve stops with
 ``"max_iter"`` after ``max_iter`` SQP iterations.
 
 Counting
@@ -365,6 +367,13 @@ STALL_ITERATIONS = 2
 # noise), violation fixed at 1.9e-5, for 40 iterations and 0.47 s of one
 # replan; it now stops after 9.
 FLAT_MERIT = 1e-10
+# ... and so does one whose line search takes at most SHORT_STEP of the
+# steps of QPs that OSQP did not finish, in STALL_ITERATIONS consecutive
+# ordinary iterations. On stairs seed 17 a start crept on like that, each
+# QP "solved inaccurate" after 2,000 ADMM iterations and each step 0.4 % of
+# its QP's, for 35 iterations and 0.12 s of one replan. On 33 benchmark
+# runs three starts of 1,839 met this rule, none of which converged.
+SHORT_STEP = 0.01
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
 REGULARISATION_MIN = 1e-8   # floor of that multiple, keeps P positive definite
@@ -559,7 +568,8 @@ class SQPSolver:
         Stop as ``"infeasible"`` after this many consecutive restoration
         steps predicted to remove less than :data:`STALL_FRACTION` of the
         violation, and as ``"stalled"`` after this many consecutive
-        steps that lower the merit by at most :data:`FLAT_MERIT`
+        steps that lower the merit by at most :data:`FLAT_MERIT` or
+        ordinary steps of at most :data:`SHORT_STEP` after unfinished QPs
         (a multi-start's cuts; default: never).
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
@@ -1214,6 +1224,7 @@ class SQPSolver:
         tol_step = self.tol_step
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
         flat = 0      # consecutive steps that left the merit where it was
+        short = 0     # consecutive short steps along unfinished QPs' directions
         restore_next = False   # start the next iteration with the restoration QP
         last_restored = False  # the last accepted step was a restoration step
         self._y_restore = None  # the last restoration QP's multipliers
@@ -1337,6 +1348,8 @@ class SQPSolver:
             phi_before = f + mu * viol_before
             flat = (flat + 1 if phi_before - (f_new + mu * viol)
                     <= FLAT_MERIT * (1.0 + abs(phi_before)) else 0)
+            short = (short + 1 if not restoring and not qp_solved
+                     and alpha <= SHORT_STEP else 0)
             # Only a solved QP's duals become the multipliers: those of an
             # unfinished ADMM can be far off, and through the Newton Hessian
             # of the next iteration they fed back (a worse QP, worse duals:
@@ -1358,7 +1371,8 @@ class SQPSolver:
                 status = "converged"
             elif self.stall_iterations is not None and stalled >= self.stall_iterations:
                 status = "infeasible"
-            elif self.stall_iterations is not None and flat >= self.stall_iterations:
+            elif self.stall_iterations is not None and (flat >= self.stall_iterations or
+                                                        short >= self.stall_iterations):
                 status = "stalled"
 
         # Measures at the returned pair: those of the passing KKT test, or

@@ -527,7 +527,7 @@ def test_a_restoration_qp_after_a_restoration_step_starts_from_its_multipliers(m
     def recording(self, c, jd, x, p_ws, y_ws):
         seen.append(np.array(y_ws))
         out = real(self, c, jd, x, p_ws, y_ws)
-        seen.append(np.array(self._y_restore))
+        seen.append(np.array(out[2]))
         return out
 
     monkeypatch.setattr(SQPSolver, "_solve_restoration_qp", recording)

@@ -901,7 +901,7 @@ class SQPSolver:
             if math.isfinite(float(p.dot(p)) + float(y.dot(y))):
                 self._qp_solved = status == _QP_SOLVED
                 return _QP_OK, p, y
-        return _QP_FAILED, None, None
+        return _QP_FAILED, None, y
 
     def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True):
         """Solve the QP in the data arrays (``_Px``, ``_Ax``, ``_q``, ``_l``,
@@ -983,7 +983,9 @@ class SQPSolver:
         return res
 
     def _solve_restoration_qp(self, c, jd, x, p_ws, y_ws):
-        """The Gauss-Newton step of the violation (module docstring); (code, p).
+        """The Gauss-Newton step of the violation (module docstring); (code,
+        p, y), ``y`` this QP's own multipliers (None if OSQP gave none), the
+        warm start of a restoration QP that follows.
 
         Same OSQP instance and patterns: the violated rows move from the
         constraints into the cost (their bounds become infinite), so only the
@@ -1008,12 +1010,11 @@ class SQPSolver:
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
         status, p, y = self._solve_qp_data(p_ws, y_ws, P, jd, polish=False)
-        self._y_restore = y
         self._qp_solved = False     # no multipliers of the NLP in this QP
         if status in _QP_USABLE:
             if math.isfinite(float(p.dot(p))):
-                return _QP_OK, p
-        return _QP_FAILED, None
+                return _QP_OK, p, y
+        return _QP_FAILED, None, y
 
     def _second_order_correction(self, x, p, c_trial, phi0, decrease, noise, mu):
         """Try the full step corrected for the constraints' curvature.
@@ -1227,7 +1228,7 @@ class SQPSolver:
         short = 0     # consecutive short steps along unfinished QPs' directions
         restore_next = False   # start the next iteration with the restoration QP
         last_restored = False  # the last accepted step was a restoration step
-        self._y_restore = None  # the last restoration QP's multipliers
+        y_restore = None       # the last restoration QP's multipliers
         while status is None:
             if iterations == self.max_iter:
                 status = "max_iter"
@@ -1251,9 +1252,8 @@ class SQPSolver:
                     # after a restoration step, the last restoration QP's
                     # multipliers, whose active set is likely this one's,
                     # are the better warm start (see RESTORE_AGAIN)
-                    y_rs = (self._y_restore if last_restored and self._y_restore is not None
-                            else y_ws)
-                    code, p = self._solve_restoration_qp(c, jd, x, p_ws, y_rs)
+                    y_rs = y_restore if last_restored and y_restore is not None else y_ws
+                    code, p, y_restore = self._solve_restoration_qp(c, jd, x, p_ws, y_rs)
                     yq = y     # the multipliers stay as they are
                 else:
                     code, p, yq = self._solve_qp(g, c, jd, x, matrices, p_ws, y_ws,

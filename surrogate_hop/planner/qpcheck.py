@@ -197,7 +197,7 @@ def _kkt_holds(Ps, q, J, l, u, side, x, y, tol):
 @njit(cache=True)
 def active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x, y, tol, max_updates,
                      x_out, y_out):
-    """Solve the QP on the active set of the ADMM pair ``(x, y)``; test it.
+    """Solve the QP on the active set of the pair ``(x, y)``; test it.
 
     Parameters
     ----------
@@ -209,7 +209,8 @@ def active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x, y, tol, max_updates,
     l, u : ndarray, shape (m + n,)
         Row bounds in OSQP's order; infinite where a row is one-sided.
     x, y : ndarray, shapes (n,) and (m + n,)
-        The ADMM pair the active set is read from.
+        The primal-dual pair (a warm start, or an ADMM point) the active
+        set is read from.
     tol : float
         Tolerance of the optimality test: primal violation ``<= tol (1 +
         |bound|)``, stationarity ``<= tol (1 + max|q|)``, an active row's

@@ -744,7 +744,7 @@ class SQPSolver:
         self.osqp_settings = settings
         self._polishing = bool(settings.get("polishing"))
         self._eps_fine = (float(settings["eps_abs"]), float(settings["eps_rel"]))
-        self._J_dense = np.zeros((m, n))   # for the Newton Hessian and restoration QPs
+        self._J_dense = np.zeros((m, n))   # dense Jacobian of a restoration QP
         self.fixed_rho_solves = 0   # QPs handed on to the fixed-rho instance
         self.qp = osqp.OSQP()
         self.qp_fixed_rho = None
@@ -901,7 +901,7 @@ class SQPSolver:
             if math.isfinite(float(p.dot(p)) + float(y.dot(y))):
                 self._qp_solved = status == _QP_SOLVED
                 return _QP_OK, p, y
-        return _QP_FAILED, None, y
+        return _QP_FAILED, None, None
 
     def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True):
         """Solve the QP in the data arrays (``_Px``, ``_Ax``, ``_q``, ``_l``,
@@ -922,14 +922,11 @@ class SQPSolver:
         """
         qp = self.qp
         if self.active_set_first:
-            p, y = np.empty(self.n), np.empty(self.m + self.n)
-            if active_set_solve(P, self._q, jd, self._jac_rows, self._jac_cols,
-                                self._l, self._u, p_ws, y_ws, ACTIVE_SET_TOL,
-                                ACTIVE_SET_UPDATES, p, y):
-                self.active_set_solves += 1
+            solution = self._active_set_solve(P, jd, p_ws, y_ws)
+            if solution is not None:
                 self.warm_active_set_solves += 1
                 self._qp_stale |= matrices
-                return _QP_SOLVED, p, y
+                return (_QP_SOLVED,) + solution
         if matrices or self._qp_stale:
             qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
             self._qp_stale = False
@@ -944,12 +941,9 @@ class SQPSolver:
             if status in _QP_INFEASIBLE:
                 return status, None, None
             if status == _QP_SOLVED:
-                p, y = np.empty(self.n), np.empty(self.m + self.n)
-                if active_set_solve(P, self._q, jd, self._jac_rows, self._jac_cols,
-                                    self._l, self._u, res.x, res.y, ACTIVE_SET_TOL,
-                                    ACTIVE_SET_UPDATES, p, y):
-                    self.active_set_solves += 1
-                    return status, p, y
+                solution = self._active_set_solve(P, jd, res.x, res.y)
+                if solution is not None:
+                    return (status,) + solution
             if status != _QP_MAX_ITER:
                 # ADMM goes on from there, to the fine accuracy
                 qp.update_settings(eps_abs=self._eps_fine[0], eps_rel=self._eps_fine[1],
@@ -969,6 +963,17 @@ class SQPSolver:
         if status in _QP_INFEASIBLE:
             return status, None, None
         return status, np.array(res.x), np.array(res.y)
+
+    def _active_set_solve(self, P, jd, x, y):
+        """The QP in the data arrays solved on the active set of ``(x, y)``
+        (:func:`.qpcheck.active_set_solve`): ``(p, y)`` if the result passes
+        the QP's optimality test, else None."""
+        p_out, y_out = np.empty(self.n), np.empty(self.m + self.n)
+        if active_set_solve(P, self._q, jd, self._jac_rows, self._jac_cols, self._l,
+                            self._u, x, y, ACTIVE_SET_TOL, ACTIVE_SET_UPDATES, p_out, y_out):
+            self.active_set_solves += 1
+            return p_out, y_out
+        return None
 
     def _run_osqp(self, qp, p_ws, y_ws, polish):
         """One warm-started solve of an OSQP instance, ADMM iterations counted."""

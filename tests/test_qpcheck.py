@@ -45,6 +45,14 @@ def qp_with_known_solution(seed, n=8, m=5):
                 cols=cols.ravel().astype(np.int64), l=l, u=u, x=x, y=y)
 
 
+def bounded_parabola():
+    """min (x - 1)^2 / 2 s.t. x >= 0: the solution x = 1 leaves the bound
+    inactive."""
+    return dict(P=np.ones((1, 1)), q=np.array([-1.0]), jd=np.empty(0),
+                rows=np.empty(0, np.int64), cols=np.empty(0, np.int64),
+                l=np.array([0.0]), u=np.array([np.inf]), x=np.ones(1), y=np.zeros(1))
+
+
 def call(qp, x, y, P=None, updates=0):
     n, mn = qp["x"].size, qp["y"].size
     x_out, y_out = np.empty(n), np.empty(mn)
@@ -110,9 +118,7 @@ def test_a_row_wrongly_taken_as_active_fails_the_sign_test():
     # min (x - 1)^2 / 2 s.t. x >= 0: the bound is inactive at x = 1. A pair
     # that claims it active (x = 0, y < 0) gives x = 0 with y = +1, a lower
     # bound's multiplier of the wrong sign.
-    qp = dict(P=np.ones((1, 1)), q=np.array([-1.0]), jd=np.empty(0),
-              rows=np.empty(0, np.int64), cols=np.empty(0, np.int64),
-              l=np.array([0.0]), u=np.array([np.inf]), x=np.zeros(1), y=np.zeros(1))
+    qp = bounded_parabola()
     ok, x_out, y_out = call(qp, np.array([0.0]), np.array([-0.5]))
     assert not ok and x_out[0] == 0.0 and y_out[0] == pytest.approx(1.0)
     ok, x_out, _ = call(qp, np.array([0.9]), np.array([0.0]))
@@ -157,8 +163,6 @@ def test_active_set_steps_repair_a_row_left_out():
 
 
 def test_active_set_steps_drop_a_row_of_the_wrong_sign():
-    qp = dict(P=np.ones((1, 1)), q=np.array([-1.0]), jd=np.empty(0),
-              rows=np.empty(0, np.int64), cols=np.empty(0, np.int64),
-              l=np.array([0.0]), u=np.array([np.inf]), x=np.zeros(1), y=np.zeros(1))
+    qp = bounded_parabola()
     ok, x_out, y_out = call(qp, np.array([0.0]), np.array([-0.5]), updates=1)
     assert ok and x_out[0] == pytest.approx(1.0) and y_out[0] == 0.0

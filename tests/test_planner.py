@@ -1,6 +1,9 @@
 """The horizon NLP's derivatives, the Newton-SQP on it, and whole runs with
 the exact-map planner (the surrogate planner is exercised where the shipped
 surrogate exists)."""
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -214,6 +217,19 @@ def test_warm_up_leaves_the_runs_after_it_unchanged():
     assert len(after) == len(before) > 0
     for a, b in zip(after, before):
         assert a["control"] == b["control"] and a["next_apex"] == b["next_apex"]
+
+
+def test_warm_up_loads_the_qp_kernels_in_a_fresh_process():
+    """Both active-set kernels are loaded by the warm-up, even the primal
+    method's, which its plans on level ground may not need: otherwise a
+    replan pays for the load, or for the compilation on a fresh install."""
+    code = ("from surrogate_hop.planner import make_model, qpcheck, warm_up\n"
+            "warm_up(make_model('surrogate'))\n"
+            "print(len(qpcheck.active_set_solve.signatures),"
+            " len(qpcheck.primal_active_set_solve.signatures))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.split() == ["1", "1"]
 
 
 def test_planner_reads_only_its_preview(model):

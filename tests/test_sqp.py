@@ -438,6 +438,35 @@ def test_restoration_step_is_the_bounded_gauss_newton_step():
     np.testing.assert_allclose(res.x, [1.0, np.sqrt(2.0)], atol=1e-6)
 
 
+def test_restoration_qps_are_solved_by_the_primal_method_without_osqp(monkeypatch):
+    # The problem of the test above, with the active-set solves of the
+    # planner's setting. With the primal-dual steps made to fail, each
+    # restoration QP (p = 0 is feasible in it) is solved by the primal
+    # active-set method from p = 0: the same Gauss-Newton step, and OSQP
+    # not called for it.
+    def fun(x):
+        return (1e-3 * x[1] ** 2, np.array([0.0, 2e-3 * x[1]]),
+                np.array([x[0] + x[1] ** 2]), np.array([[1.0, 2.0 * x[1]]]))
+
+    problem = DenseProblem(2, 1, fun, xl=[0, 0], xu=[1, 2], cl=[3.0], cu=[3.0])
+    monkeypatch.setattr(sqp, "active_set_solve", lambda *args: False)
+    solver = SQPSolver(problem, max_iter=1, coarse_eps=1e-3, active_set_first=True)
+    osqp_in_restoration = []
+    real_restore, real_solve = solver._solve_restoration_qp, solver.qp.solve
+
+    def restore(*args):
+        solver.qp.solve = lambda **kw: osqp_in_restoration.append(1) or real_solve(**kw)
+        try:
+            return real_restore(*args)
+        finally:
+            solver.qp.solve = real_solve
+
+    monkeypatch.setattr(solver, "_solve_restoration_qp", restore)
+    first = solver.solve(np.array([0.0, 0.1]))
+    np.testing.assert_allclose(first.x, [1.0, 2.0], atol=1e-9)
+    assert solver.primal_active_set_solves == 1 and not osqp_in_restoration
+
+
 def test_inconsistent_constraints_report_infeasible():
     # x0 >= 1 and x0 <= 0 cannot both hold: the QP is infeasible and the
     # restoration step (to x0 = 0.5, where the l1 violation is the same)

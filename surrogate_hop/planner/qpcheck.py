@@ -28,6 +28,12 @@ passes, ADMM goes on to full accuracy. (OSQP's own polish reports success
 whenever it improves on the ADMM residuals, which a wrong active set can
 do.)
 
+:func:`primal_active_set_solve` is the textbook primal active-set method
+for a QP whose feasible point is known, as ``p = 0`` is for the SQP's
+restoration QPs. Their Hessian is nearly singular, and there the
+primal-dual steps cycle; the primal method's iterates stay feasible and
+its objective never rises, so it can cycle only on degenerate ties.
+
 The problems here are small and dense (``n`` up to about 110), so the
 reduced KKT system is solved by Gaussian elimination with partial pivoting
 in a numba kernel; variables at an active bound are fixed there and drop out.
@@ -40,6 +46,9 @@ from numba import njit
 # A pivot below this, relative to the largest entry of the reduced KKT
 # matrix, means dependent active rows: the active set is rejected.
 PIVOT_FLOOR = 1e-13
+# Relative size of a row's change along a step taken as rounding noise by the
+# primal method's ratio test (a few hundred ulps of the products summed).
+ROUNDING = 1e-13
 
 
 @njit(cache=True)
@@ -174,7 +183,7 @@ def _kkt_holds(Ps, q, J, l, u, side, x, y, tol):
             s += Ps[j, i] * x[i]
         for i in range(m):
             s += J[i, j] * y[i]
-        if abs(s) > tol * (1.0 + q_scale):
+        if not abs(s) <= tol * (1.0 + q_scale):   # (NaN fails too)
             return False
     y_scale = 0.0
     for i in range(m + n):
@@ -249,3 +258,140 @@ def active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x, y, tol, max_updates,
         if update == max_updates or not _classify(J, l, u, x_out, y_out, side, target):
             return False
     return False
+
+
+@njit(cache=True)
+def _row_value(J, x, i):
+    """Row ``i`` of ``A = [J; I]`` times ``x``."""
+    m, n = J.shape
+    if i >= m:
+        return x[i - m]
+    a = 0.0
+    for j in range(n):
+        a += J[i, j] * x[j]
+    return a
+
+
+@njit(cache=True)
+def primal_active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x0, y0, tol, max_iter,
+                            x_out, y_out):
+    """Solve the QP from a feasible point by the primal active-set method.
+
+    Nocedal and Wright, Numerical Optimization, Algorithm 16.3: the
+    working set starts as the rows active at ``x0`` whose multiplier in
+    ``y0`` is on that bound's side (equality rows always). Each iteration
+    solves the QP with the working set held as equalities; the step towards
+    that solution is cut where it would cross a row outside the set, which
+    then joins it; once the solution is reached, the row whose multiplier
+    has the wrong sign by most leaves it. Every iterate stays feasible and
+    the objective never rises, so unlike the primal-dual steps of
+    :func:`active_set_solve` this cannot cycle between active sets on an
+    ill-conditioned ``P`` (only on degenerate ties, which ``max_iter``
+    bounds).
+
+    Parameters are those of :func:`active_set_solve`, except ``x0``, which
+    must satisfy every row to ``tol`` (False is returned otherwise), and
+    ``max_iter``, the limit on working-set changes. Returns True if
+    ``(x_out, y_out)`` passed the same optimality test.
+    """
+    n = q.size
+    m = l.size - n
+    J = np.zeros((m, n))
+    for k in range(jd.size):
+        J[jac_rows[k], jac_cols[k]] = jd[k]
+    Ps = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            Ps[i, j] = P[i, j]
+            Ps[j, i] = P[i, j]
+    side = np.zeros(m + n, dtype=np.int64)
+    target = np.zeros(m + n)
+    x = x0.copy()
+    for i in range(m + n):
+        a = _row_value(J, x, i)
+        if a < l[i] - tol * (1.0 + abs(l[i])) or a > u[i] + tol * (1.0 + abs(u[i])):
+            return False
+        if l[i] == u[i]:
+            side[i], target[i] = 2, l[i]
+        elif y0[i] < 0.0 and l[i] > -np.inf and a - l[i] <= tol * (1.0 + abs(l[i])):
+            side[i], target[i] = -1, l[i]
+        elif y0[i] > 0.0 and u[i] < np.inf and u[i] - a <= tol * (1.0 + abs(u[i])):
+            side[i], target[i] = 1, u[i]
+    # a row's change along a step within rounding of zero (a row parallel
+    # to the working set's, say) does not block it
+    row_scale = np.ones(m + n)
+    for i in range(m):
+        row_scale[i] = 0.0
+        for j in range(n):
+            row_scale[i] += abs(J[i, j])
+    x_eq = np.empty(n)
+    for it in range(max_iter):
+        if not _equality_qp(Ps, q, J, side, target, x_eq, y_out):
+            if it > 0:
+                return False
+            # the guessed rows are dependent: start from the equality rows
+            for i in range(m + n):
+                if side[i] != 2:
+                    side[i], target[i] = 0, 0.0
+            if not _equality_qp(Ps, q, J, side, target, x_eq, y_out):
+                return False
+        d_max = 0.0
+        x_max = 1.0
+        for j in range(n):
+            d_max = max(d_max, abs(x_eq[j] - x[j]))
+            x_max = max(x_max, abs(x[j]))
+        if d_max <= tol * x_max:
+            # at the working set's solution: a row whose multiplier says
+            # the objective falls by leaving its bound leaves the set
+            y_scale = 0.0
+            for i in range(m + n):
+                y_scale = max(y_scale, abs(y_out[i]))
+            worst, drop = tol * (1.0 + y_scale), -1
+            for i in range(m + n):
+                wrong = y_out[i] if side[i] == -1 else (-y_out[i] if side[i] == 1 else 0.0)
+                if wrong > worst:
+                    worst, drop = wrong, i
+            if drop < 0:
+                for j in range(n):
+                    x_out[j] = x_eq[j]
+                return _kkt_holds(Ps, q, J, l, u, side, x_out, y_out, tol)
+            side[drop], target[drop] = 0, 0.0
+            continue
+        # longest feasible fraction of the step, and the row that blocks it
+        t, block, block_side = 1.0, -1, 0
+        for i in range(m + n):
+            if side[i] != 0:
+                continue
+            a = _row_value(J, x, i)
+            da = _row_value(J, x_eq, i) - a
+            if abs(da) <= ROUNDING * row_scale[i] * d_max:
+                continue
+            if da > 0.0 and u[i] < np.inf:
+                s = max(u[i] - a, 0.0) / da
+                if s < t:
+                    t, block, block_side = s, i, 1
+            elif da < 0.0 and l[i] > -np.inf:
+                s = max(a - l[i], 0.0) / -da
+                if s < t:
+                    t, block, block_side = s, i, -1
+        for j in range(n):
+            x[j] += t * (x_eq[j] - x[j])
+        if block >= 0:
+            side[block] = block_side
+            target[block] = u[block] if block_side == 1 else l[block]
+    return False
+
+
+def load_kernels():
+    """Solve a one-variable QP with each method (min (x - 1)^2 / 2, x >= 0):
+    this loads their numba kernels from the cache, or compiles them on a
+    fresh install, which the first call inside a replan would otherwise pay
+    for. A planner's warm-up may see no QP that needs the primal method."""
+    P, q = np.ones((1, 1)), np.array([-1.0])
+    jd, idx = np.empty(0), np.empty(0, dtype=np.int64)
+    l, u = np.array([0.0]), np.array([np.inf])
+    x, y = np.zeros(1), np.zeros(1)
+    x_out, y_out = np.empty(1), np.empty(1)
+    ok = active_set_solve(P, q, jd, idx, idx, l, u, x, y, 1e-9, 1, x_out, y_out)
+    ok &= primal_active_set_solve(P, q, jd, idx, idx, l, u, x, y, 1e-9, 3, x_out, y_out)
+    return bool(ok)

@@ -66,7 +66,12 @@ do; taking its word at 1e-3 put feet in ditches on four of nine benchmark
 runs.) With ``active_set_first`` (the planner's setting too), the
 active-set solve is first tried on the active set of the QP's warm start,
 that is the last QP's; if its result passes, OSQP is not called at all.
-Both the ordinary and the restoration QPs are solved this way.
+Both the ordinary and the restoration QPs are solved this way. A
+restoration QP whose warm start fails then goes to the primal active-set
+method (``qpcheck.primal_active_set_solve``) from ``p = 0``, which
+satisfies its rows: its Hessian ``J_V'J_V`` is nearly singular, and there
+the primal-dual steps cycle and ADMM crawls, while the primal method's
+iterates stay feasible and its objective never rises.
 
 OSQP outcomes are handled as follows:
 
@@ -211,7 +216,7 @@ from numba import njit
 from scipy import sparse
 
 from ..errors import SurrogateHopError
-from .qpcheck import active_set_solve
+from .qpcheck import active_set_solve, primal_active_set_solve
 
 # --- OSQP -------------------------------------------------------------------
 # osqp >= 1.0 setting names (0.6 called polishing "polish").  The SQP's
@@ -295,6 +300,11 @@ ACTIVE_SET_TOL = 1e-7
 # for 1.12, 1.04, 0.86, 0.83 and 0.83 million ADMM iterations; the
 # restoration QPs, nearly singular, gain most.
 ACTIVE_SET_UPDATES = 8
+# Limit on working-set changes of the primal active-set method
+# (qpcheck.primal_active_set_solve), which the restoration QPs get from
+# p = 0 when their warm start's active set fails: their Hessian J_V'J_V is
+# nearly singular, and there the primal-dual steps cycle and ADMM crawls.
+PRIMAL_ACTIVE_SET_ITER = 100
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
 # The QP of an iteration: the ordinary one; the restoration QP, when that is
 # infeasible; the held QP, when the restoration step cannot lower the merit.
@@ -604,7 +614,10 @@ class SQPSolver:
         QPs finished by the active-set solve (``coarse_eps``,
         ``active_set_first``), over the solver's life.
     warm_active_set_solves : int
-        Those of them solved from the warm start, without OSQP.
+        Those of them solved without OSQP: from the warm start, or by the
+        primal method.
+    primal_active_set_solves : int
+        Those of them solved by the primal method (restoration QPs).
     P_nnz, A_nnz : int
         Fixed number of stored entries of the QP matrices ``P`` and ``A``.
     max_iter, abandon, stall_iterations
@@ -638,7 +651,8 @@ class SQPSolver:
         self.coarse_eps = coarse_eps
         self.active_set_solves = 0   # QPs finished by the active-set solve
         self.active_set_first = bool(active_set_first)
-        self.warm_active_set_solves = 0   # ... on the warm start's active set
+        self.warm_active_set_solves = 0   # ... without OSQP
+        self.primal_active_set_solves = 0   # ... of which by the primal method
         self._qp_stale = False   # OSQP's P and A lag behind the data arrays
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
@@ -745,6 +759,7 @@ class SQPSolver:
         self._polishing = bool(settings.get("polishing"))
         self._eps_fine = (float(settings["eps_abs"]), float(settings["eps_rel"]))
         self._J_dense = np.zeros((m, n))   # dense Jacobian of a restoration QP
+        self._p_zero = np.zeros(n)         # the feasible point of a restoration QP
         self.fixed_rho_solves = 0   # QPs handed on to the fixed-rho instance
         self.qp = osqp.OSQP()
         self.qp_fixed_rho = None
@@ -903,7 +918,7 @@ class SQPSolver:
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
-    def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True):
+    def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True, p_feasible=None):
         """Solve the QP in the data arrays (``_Px``, ``_Ax``, ``_q``, ``_l``,
         ``_u``; ``P`` and ``jd`` the same matrices, dense and as Jacobian
         values) from ``(p_ws, y_ws)``; returns ``(status, p, y)``, OSQP's
@@ -919,10 +934,16 @@ class SQPSolver:
         on from where it stopped, to the full accuracy. If adaptive rho runs
         out of iterations, the QP is solved again with rho fixed
         (:data:`ADAPTIVE_RHO_ITER`). ``polish=False`` skips OSQP's polishing.
+        ``p_feasible``: a point known to satisfy the QP's rows; with
+        ``active_set_first``, a warm start whose active set fails is
+        followed by the primal active-set method from it
+        (:data:`PRIMAL_ACTIVE_SET_ITER`) before OSQP.
         """
         qp = self.qp
         if self.active_set_first:
             solution = self._active_set_solve(P, jd, p_ws, y_ws)
+            if solution is None and p_feasible is not None:
+                solution = self._primal_active_set_solve(P, jd, p_feasible, y_ws)
             if solution is not None:
                 self.warm_active_set_solves += 1
                 self._qp_stale |= matrices
@@ -975,6 +996,20 @@ class SQPSolver:
             return p_out, y_out
         return None
 
+    def _primal_active_set_solve(self, P, jd, p_feasible, y_guess):
+        """The QP in the data arrays solved by the primal active-set method
+        from the feasible ``p_feasible``, its working set guessed from the
+        signs of ``y_guess`` (:func:`.qpcheck.primal_active_set_solve`):
+        ``(p, y)`` if the result passes the QP's optimality test, else None."""
+        p_out, y_out = np.empty(self.n), np.empty(self.m + self.n)
+        if primal_active_set_solve(P, self._q, jd, self._jac_rows, self._jac_cols, self._l,
+                                   self._u, p_feasible, y_guess, ACTIVE_SET_TOL,
+                                   PRIMAL_ACTIVE_SET_ITER, p_out, y_out):
+            self.active_set_solves += 1
+            self.primal_active_set_solves += 1
+            return p_out, y_out
+        return None
+
     def _run_osqp(self, qp, p_ws, y_ws, polish):
         """One warm-started solve of an OSQP instance, ADMM iterations counted."""
         unpolished = self._polishing and not polish
@@ -1014,7 +1049,9 @@ class SQPSolver:
         uc[rows] = np.inf
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
-        status, p, y = self._solve_qp_data(p_ws, y_ws, P, jd, polish=False)
+        # p = 0 satisfies every row left in this QP
+        status, p, y = self._solve_qp_data(p_ws, y_ws, P, jd, polish=False,
+                                           p_feasible=self._p_zero)
         self._qp_solved = False     # no multipliers of the NLP in this QP
         if status in _QP_USABLE:
             if math.isfinite(float(p.dot(p))):

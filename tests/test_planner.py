@@ -232,6 +232,30 @@ def test_warm_up_loads_the_qp_kernels_in_a_fresh_process():
     assert out.stdout.split() == ["1", "1"]
 
 
+def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):
+    """run() sets up the QP of every (N, terminal) a replan may ask for
+    before the first one (HorizonPlanner.prepare): no replan pays for a
+    setup. The run asks for receding and final plans of several N."""
+    prepared, asked = [], set()
+    real_prepare, real_solver = HorizonPlanner.prepare, HorizonPlanner.solver
+
+    def prepare(self):
+        real_prepare(self)
+        prepared.append(set(self._solvers))
+
+    def solver(self, N, terminal):
+        if prepared:
+            asked.add((N, terminal))
+        return real_solver(self, N, terminal)
+
+    monkeypatch.setattr(HorizonPlanner, "prepare", prepare)
+    monkeypatch.setattr(HorizonPlanner, "solver", solver)
+    res = run(Terrain.generate("mixed", seed=3), planner=make_model("surrogate"))
+    assert res.success and len(prepared) == 1
+    assert asked <= prepared[0]
+    assert {t for _, t in asked} == {RECEDING, FINAL} and len(asked) >= 4
+
+
 def test_planner_reads_only_its_preview(model):
     """Two terrains equal on the first preview window, different beyond it,
     give the same first plan."""

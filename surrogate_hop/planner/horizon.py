@@ -146,6 +146,22 @@ class HorizonPlanner:
                                                  active_set_first=QP_ACTIVE_SET_FIRST))
         return self._solvers[key]
 
+    def prepare(self):
+        """Set up the NLP and SQP solver of every (N, terminal) that
+        :meth:`problems` can ask for, about 2 ms each, so that no replan pays
+        for it: a hopper does this before its first apex. Receding plans
+        cover between one step and the preview, so N runs from 1 to the
+        most steps of the shortest length in the preview; final plans start
+        when at most FINAL_EARLY more than the preview is left, and take up
+        to half a shortest step more than that."""
+        d_min = self.limits.step_length[0]
+        n_receding = max(self.limits.steps_for(self.horizon), default=1)
+        n_final = max(1, int(np.floor((self.horizon + FINAL_EARLY + 0.5 * d_min) / d_min)))
+        for N in range(1, n_receding + 1):
+            self.solver(N, RECEDING)
+        for N in range(1, n_final + 1):
+            self.solver(N, FINAL)
+
     def problems(self, z0, view, length, goal):
         """(terminal, target, [N ...]) for the apex z0 on a terrain of ``length``.
 

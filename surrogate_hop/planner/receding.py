@@ -181,6 +181,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     goal = (start["xd"], start["y"] + ground, start["y"])  # speed, height, height above ground
     z = np.array([start["x"], start["xd"], start["y"] + ground])
     hp = HorizonPlanner(model, limits, horizon)
+    hp.prepare()    # every N's QP set up before the first apex
     steps, status = [], "max_steps"
     counters = new_counters()
     for _ in range(max_steps):

@@ -467,6 +467,36 @@ def test_restoration_qps_are_solved_by_the_primal_method_without_osqp(monkeypatc
     assert solver.primal_active_set_solves == 1 and not osqp_in_restoration
 
 
+def test_restoration_qp_kernel_matches_its_definition():
+    # V: the equality rows and the rows the step's bounds say are violated;
+    # P = J_V'J_V (+ reg times its largest diagonal entry), q = J_V' r with
+    # r = c - b, the rows of V freed. The reference is the dense numpy form.
+    rng = np.random.default_rng(7)
+    m, n = 30, 16
+    rows, cols = np.nonzero(rng.random((m, n)) < 0.3)
+    jd = rng.normal(size=rows.size)
+    eq = np.zeros(m, dtype=bool)
+    eq[:12] = True
+    l = rng.normal(size=m + n)
+    u = l + np.abs(rng.normal(size=m + n))
+    l[:12] = u[:12]
+    J = np.zeros((m, n))
+    J[rows, cols] = jd
+    violated = eq | (l[:m] > 0) | (u[:m] < 0)
+    r = np.where(u[:m] < 0, -u[:m], -l[:m])[violated]
+    P_ref = J[violated].T @ J[violated]
+    P_ref += 1e-3 * P_ref.diagonal().max() * np.eye(n)
+    P, q = np.empty((n, n)), np.empty(n)
+    lk, uk = l.copy(), u.copy()
+    sqp._restoration_qp(jd, rows, cols, eq, 1e-3, lk, uk, P, q)
+    np.testing.assert_allclose(P, P_ref, atol=1e-12)
+    np.testing.assert_allclose(q, J[violated].T @ r, atol=1e-12)
+    assert np.all(np.isneginf(lk[:m][violated])) and np.all(np.isposinf(uk[:m][violated]))
+    np.testing.assert_array_equal(lk[:m][~violated], l[:m][~violated])
+    np.testing.assert_array_equal(lk[m:], l[m:])
+    assert 0 < violated.sum() - eq.sum() < m - eq.sum()   # some rows of each kind
+
+
 def test_inconsistent_constraints_report_infeasible():
     # x0 >= 1 and x0 <= 0 cannot both hold: the QP is infeasible and the
     # restoration step (to x0 = 0.5, where the l1 violation is the same)

@@ -485,6 +485,47 @@ def _convexify(H, jd, jac_rows, jac_cols, eq_mask, rho, curvature_floor, B):
     return rho
 
 
+@njit(cache=True)
+def _restoration_qp(jd, jac_rows, jac_cols, eq_mask, reg, l, u, P, q):
+    """The restoration QP of ``SQPSolver._solve_restoration_qp`` from the
+    ordinary QP's row bounds ``l, u`` (OSQP order: the m constraint rows,
+    then the n variable bounds), in place.
+
+    V are the equality rows and the rows the step's bounds say are violated
+    (``l_i > 0`` or ``u_i < 0``), each with its residual ``r_i = c_i - b_i``
+    (b the bound it violates; ``-l_i`` or ``-u_i``). Fills ``P = J_V'J_V``
+    plus ``reg`` times its largest diagonal entry on the diagonal and ``q =
+    J_V' r``, and frees the rows of V in ``l, u`` (they are in the cost).
+    """
+    n = q.size
+    m = eq_mask.size
+    J = np.zeros((m, n))
+    for k in range(jd.size):
+        J[jac_rows[k], jac_cols[k]] = jd[k]
+    P[:, :] = 0.0
+    q[:] = 0.0
+    for i in range(m):
+        if u[i] < 0.0:
+            r = -u[i]
+        elif l[i] > 0.0 or eq_mask[i]:
+            r = -l[i]
+        else:
+            continue
+        for a in range(n):
+            ja = J[i, a]
+            if ja != 0.0:
+                q[a] += ja * r
+                for b in range(n):
+                    P[a, b] += ja * J[i, b]
+        l[i] = -np.inf
+        u[i] = np.inf
+    d = 1e-300
+    for a in range(n):
+        d = max(d, P[a, a])
+    for a in range(n):
+        P[a, a] += reg * d
+
+
 @dataclass
 class SQPResult:
     """Outcome of :meth:`SQPSolver.solve`.
@@ -758,7 +799,7 @@ class SQPSolver:
         self.osqp_settings = settings
         self._polishing = bool(settings.get("polishing"))
         self._eps_fine = (float(settings["eps_abs"]), float(settings["eps_rel"]))
-        self._J_dense = np.zeros((m, n))   # dense Jacobian of a restoration QP
+        self._P_restore = np.empty((n, n))   # a restoration QP's Hessian
         self._p_zero = np.zeros(n)         # the feasible point of a restoration QP
         self.fixed_rho_solves = 0   # QPs handed on to the fixed-rho instance
         self.qp = osqp.OSQP()
@@ -1031,22 +1072,12 @@ class SQPSolver:
         constraints into the cost (their bounds become infinite), so only the
         values of ``P``, ``q``, ``l`` and ``u`` change.
         """
-        lc, uc = self._step_bounds(c, x)
-        above = uc < 0.0
-        rows = above | (lc > 0.0) | self._eq_mask
-        # residual c - b of each row in V: b the upper bound where c is
-        # above it, else the lower one (equality rows: cl == cu)
-        r = np.where(above, -uc, -lc)[rows]
-        Jd = self._J_dense
-        Jd[self._jac_rows, self._jac_cols] = jd
-        Jv = Jd[rows]
-        P = Jv.T @ Jv
-        P.flat[:: self.n + 1] += RESTORATION_REG * max(float(P.diagonal().max()), 1e-300)
+        self._step_bounds(c, x)
+        P = self._P_restore
+        _restoration_qp(jd, self._jac_rows, self._jac_cols, self._eq_mask, RESTORATION_REG,
+                        self._l, self._u, P, self._q)
         P.take(self._P_flat, out=self._Px)
         self._Ax[self._jac_pos] = jd
-        np.dot(Jv.T, r, out=self._q)
-        lc[rows] = -np.inf
-        uc[rows] = np.inf
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
         # p = 0 satisfies every row left in this QP

@@ -144,6 +144,8 @@ def scipy_replans(k=SCIPY_REPLANS, progress=print):
         view = terr.crop(z[0], z[0] + 4.0)
         ours = HorizonPlanner(ExactModel(), Limits(), 4.0)
         sur = HorizonPlanner(surrogate_model(), Limits(), 4.0)
+        ours.prepare()   # QPs set up before the timed replan, as in a run
+        sur.prepare()
         t = time.perf_counter()
         plan_s = sur.plan(z, view, terr.length, goal)
         t_sur = time.perf_counter() - t

@@ -204,6 +204,21 @@ def _kkt_holds(Ps, q, J, l, u, side, x, y, tol):
 
 
 @njit(cache=True)
+def _dense(P, jd, jac_rows, jac_cols, m, n):
+    """The dense Jacobian J (m, n) from its values, and P made symmetric
+    from its upper triangle (the only part read, as OSQP does)."""
+    J = np.zeros((m, n))
+    for k in range(jd.size):
+        J[jac_rows[k], jac_cols[k]] = jd[k]
+    Ps = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            Ps[i, j] = P[i, j]
+            Ps[j, i] = P[i, j]
+    return J, Ps
+
+
+@njit(cache=True)
 def active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x, y, tol, max_updates,
                      x_out, y_out):
     """Solve the QP on the active set of the pair ``(x, y)``; test it.
@@ -239,14 +254,7 @@ def active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x, y, tol, max_updates,
     """
     n = q.size
     m = l.size - n
-    J = np.zeros((m, n))
-    for k in range(jd.size):
-        J[jac_rows[k], jac_cols[k]] = jd[k]
-    Ps = np.empty((n, n))
-    for i in range(n):
-        for j in range(i, n):
-            Ps[i, j] = P[i, j]
-            Ps[j, i] = P[i, j]
+    J, Ps = _dense(P, jd, jac_rows, jac_cols, m, n)
     side = np.zeros(m + n, dtype=np.int64)
     target = np.zeros(m + n)
     _classify(J, l, u, x, y, side, target)
@@ -296,14 +304,7 @@ def primal_active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, x0, y0, tol, max
     """
     n = q.size
     m = l.size - n
-    J = np.zeros((m, n))
-    for k in range(jd.size):
-        J[jac_rows[k], jac_cols[k]] = jd[k]
-    Ps = np.empty((n, n))
-    for i in range(n):
-        for j in range(i, n):
-            Ps[i, j] = P[i, j]
-            Ps[j, i] = P[i, j]
+    J, Ps = _dense(P, jd, jac_rows, jac_cols, m, n)
     side = np.zeros(m + n, dtype=np.int64)
     target = np.zeros(m + n)
     x = x0.copy()

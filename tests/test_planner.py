@@ -220,16 +220,28 @@ def test_warm_up_leaves_the_runs_after_it_unchanged():
 
 
 def test_warm_up_loads_the_qp_kernels_in_a_fresh_process():
-    """Both active-set kernels are loaded by the warm-up, even the primal
-    method's, which its plans on level ground may not need: otherwise a
-    replan pays for the load, or for the compilation on a fresh install."""
-    code = ("from surrogate_hop.planner import make_model, qpcheck, warm_up\n"
-            "warm_up(make_model('surrogate'))\n"
-            "print(len(qpcheck.active_set_solve.signatures),"
-            " len(qpcheck.primal_active_set_solve.signatures))\n")
+    """The kernels of the restoration QP (its assembly, the primal method)
+    and the active-set solve are loaded by the warm-up, though its plans on
+    level ground may need no restoration: otherwise a replan pays for the
+    load, or for the compilation on a fresh install."""
+    code = ("from surrogate_hop.planner import make_model, qpcheck, run, sqp, warm_up\n"
+            "from surrogate_hop.terrain import Terrain\n"
+            "kernels = (qpcheck.active_set_solve, qpcheck.primal_active_set_solve,"
+            " sqp._restoration_qp)\n"
+            "model = make_model('surrogate')\n"
+            "warm_up(model)\n"
+            "print(*[len(k.signatures) for k in kernels])\n"
+            "calls = []\n"
+            "real = sqp.SQPSolver._solve_restoration_qp\n"
+            "sqp.SQPSolver._solve_restoration_qp = (\n"
+            "    lambda self, *args: calls.append(1) or real(self, *args))\n"
+            "run(Terrain.generate('mixed', seed=3), planner=model, max_steps=3)\n"
+            "print(*[len(k.signatures) for k in kernels], min(len(calls), 1))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
-    assert out.stdout.split() == ["1", "1"]
+    # loaded by the warm-up, with the signatures that a run's restoration
+    # QPs then use (no new compilation in them)
+    assert out.stdout.split() == ["1"] * 7
 
 
 def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):

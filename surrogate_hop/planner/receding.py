@@ -9,7 +9,7 @@ import numpy as np
 from .. import exact
 from ..errors import SurrogateHopError
 from . import check as chk
-from . import qpcheck
+from . import sqp
 from .horizon import HorizonPlanner
 from .model import ExactModel, SurrogateModel
 from .nlp import Limits
@@ -122,7 +122,7 @@ def warm_up(model, limits=None):
     for x in (START["x"], terr.length - 1.5):
         z = np.array([x, START["xd"], START["y"]])
         hp.plan(z, terr.crop(x, x + 4.0), terr.length, goal)
-    qpcheck.load_kernels()   # the primal method, if these plans needed none
+    sqp.load_kernels()   # the restoration QP's kernels, if these plans needed none
 
 
 def step_record(z0, res, plan_time, check, planner_N):

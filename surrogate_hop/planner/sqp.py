@@ -216,6 +216,7 @@ from numba import njit
 from scipy import sparse
 
 from ..errors import SurrogateHopError
+from . import qpcheck
 from .qpcheck import active_set_solve, primal_active_set_solve
 
 # --- OSQP -------------------------------------------------------------------
@@ -524,6 +525,20 @@ def _restoration_qp(jd, jac_rows, jac_cols, eq_mask, reg, l, u, P, q):
         d = max(d, P[a, a])
     for a in range(n):
         P[a, a] += reg * d
+
+
+def load_kernels():
+    """Load (or, on a fresh install, compile) the numba kernels that a
+    solve may call only on some problems: the restoration QP's assembly and
+    both active-set methods. A planner's warm-up may meet no restoration
+    QP, and the first one inside a replan would pay for the load."""
+    n, m = 1, 1
+    P, q = np.empty((n, n)), np.empty(n)
+    l, u = np.array([0.5, -1.0]), np.array([0.5, 1.0])
+    idx = np.zeros(1, dtype=np.int64)
+    _restoration_qp(np.ones(1), idx, idx, np.ones(m, dtype=np.bool_), RESTORATION_REG,
+                    l, u, P, q)
+    return qpcheck.load_kernels()
 
 
 @dataclass

@@ -579,6 +579,36 @@ def test_restoration_follows_restoration_while_the_linearisation_is_inconsistent
     assert full.qp_iterations > res.qp_iterations
 
 
+def test_the_newton_hessian_is_built_only_for_ordinary_qps(monkeypatch):
+    # Newton mode on the slow restoration problem: most iterations start
+    # with the restoration QP (RESTORE_AGAIN), which needs no Hessian. One
+    # is built at each point where an ordinary QP is solved, and nowhere
+    # else.
+    class WithHessian(DenseProblem):
+        points = []
+
+        def hessian(self, x, y_c):
+            self.points.append(float(x[0]))
+            return np.array([[y_c[0] * np.exp(x[0])]])
+
+    ordinary = set()
+    real = SQPSolver._solve_qp
+
+    def counted(self, g, c, jd, x, *args, **kwargs):
+        ordinary.add(float(x[0]))
+        return real(self, g, c, jd, x, *args, **kwargs)
+
+    monkeypatch.setattr(SQPSolver, "_solve_qp", counted)
+    base = _slow_restoration_problem()
+    problem = WithHessian(1, 1, base._fun, xl=base.xl, xu=base.xu, cl=base.cl, cu=base.cu)
+    res = SQPSolver(problem, max_iter=200, hessian="exact").solve(np.zeros(1))
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x[0], np.log(1e6), rtol=1e-8)
+    assert set(problem.points) == ordinary
+    assert len(problem.points) == len(ordinary)       # one per point
+    assert 2 <= len(problem.points) <= res.iterations / 2
+
+
 def test_a_restoration_qp_after_a_restoration_step_starts_from_its_multipliers(monkeypatch):
     seen = []
     real = SQPSolver._solve_restoration_qp

@@ -639,11 +639,14 @@ class SQPSolver:
         (a multi-start's cuts; default: never).
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
-        iteration ``problem.hessian(x, y_c)`` returns the dense Hessian of
-        the Lagrangian ``f + y_c' c``, which is made positive definite by
-        adding ``rho J_E' J_E`` (equality rows; it leaves the QP step
-        unchanged) and flipping any eigenvalue still negative (Newton-SQP;
-        the line search still globalises; see ``_set_exact_hessian``).
+        iteration that solves an ordinary QP, ``problem.hessian(x, y_c)``
+        returns the dense Hessian of the Lagrangian ``f + y_c' c``, which is
+        made positive definite by adding ``rho J_E' J_E`` (equality rows; it
+        leaves the QP step unchanged) and flipping any eigenvalue still
+        negative (Newton-SQP; the line search still globalises; see
+        ``_set_exact_hessian``). An iteration that starts with the
+        restoration QP (:data:`RESTORE_AGAIN`) needs no Hessian, but for the
+        penalty's curvature term, for which the last one is kept.
     coarse_eps : float, optional
         ADMM accuracy (OSQP's ``eps_abs`` and ``eps_rel``) of a first,
         coarse solve of each QP, finished by an active-set solve that is
@@ -1331,8 +1334,13 @@ class SQPSolver:
             stage = _RESTORE if restore_next else _ORDINARY
             recoveries = 0
             matrices = True
-            if self.hessian_mode == "exact":
+            # The Newton Hessian is built where an ordinary QP needs it. An
+            # iteration that starts with the restoration QP uses B only in
+            # the penalty's curvature term, where the last one serves.
+            hessian_due = self.hessian_mode == "exact"
+            if hessian_due and stage != _RESTORE:
                 self._set_exact_hessian(x, y[:m], jd)
+                hessian_due = False
             step = None
             while step is None and status is None:
                 restoring = stage == _RESTORE
@@ -1344,6 +1352,9 @@ class SQPSolver:
                     code, p, y_restore = self._solve_restoration_qp(c, jd, x, p_ws, y_rs)
                     yq = y     # the multipliers stay as they are
                 else:
+                    if hessian_due:
+                        self._set_exact_hessian(x, y[:m], jd)
+                        hessian_due = False
                     code, p, yq = self._solve_qp(g, c, jd, x, matrices, p_ws, y_ws,
                                                  hold=stage == _HOLD)
                 if code == _QP_PRIMAL_INFEASIBLE:

@@ -579,6 +579,37 @@ def test_restoration_follows_restoration_while_the_linearisation_is_inconsistent
     assert full.qp_iterations > res.qp_iterations
 
 
+def test_a_start_far_from_feasible_begins_with_the_restoration_qp(monkeypatch):
+    # exp(x0) = 1e6 from x0 = 0: the start's violation is about 1e6. With
+    # restore_first below it the first QP is the restoration QP, with no
+    # ordinary QP before it; above it (or None), the ordinary QP comes first
+    # (and is inconsistent). Both reach the solution.
+    kinds = []
+    real_qp, real_restore = SQPSolver._solve_qp, SQPSolver._solve_restoration_qp
+
+    def ordinary(self, *args, **kwargs):
+        kinds.append("ordinary")
+        return real_qp(self, *args, **kwargs)
+
+    def restoration(self, *args, **kwargs):
+        kinds.append("restoration")
+        return real_restore(self, *args, **kwargs)
+
+    monkeypatch.setattr(SQPSolver, "_solve_qp", ordinary)
+    monkeypatch.setattr(SQPSolver, "_solve_restoration_qp", restoration)
+    for threshold, first in ((1.0, "restoration"), (1e7, "ordinary"), (None, "ordinary")):
+        kinds.clear()
+        res = SQPSolver(_slow_restoration_problem(), max_iter=200,
+                        restore_first=threshold).solve(np.zeros(1))
+        assert res.success, res.status
+        np.testing.assert_allclose(res.x[0], np.log(1e6), rtol=1e-8)
+        assert kinds[0] == first
+        if first == "ordinary":
+            assert kinds[1] == "restoration"    # it was inconsistent
+    with pytest.raises(SurrogateHopError, match="restore_first"):
+        SQPSolver(_slow_restoration_problem(), restore_first=-1.0)
+
+
 def test_the_newton_hessian_is_built_only_for_ordinary_qps(monkeypatch):
     # Newton mode on the slow restoration problem: most iterations start
     # with the restoration QP (RESTORE_AGAIN), which needs no Hessian. One

@@ -44,6 +44,16 @@ QP_COARSE_EPS = 1e-3
 # -24 %, one run's MCOT moved (stones:3 -0.9 %). (The baseline's solves,
 # N about 15, keep plain OSQP: a dense active-set solve grows as n^3.)
 QP_ACTIVE_SET_FIRST = True
+# A start whose l1 violation exceeds this takes the restoration step first
+# (sqp.py, restore_first): at the starts of seeds 0-9 above 3, 70 % of the
+# first QPs were inconsistent, between 1 and 3 43 %, between 0.3 and 1 20 %,
+# and OSQP needs about 500 us to tell. On seeds 0-9, the codes one after the
+# other on one core, three times: replan median -11 %, -15 %, -20 %, p99
+# -24 %, -21 %, -27 %, ADMM iterations -33 %, SQP iterations +4 %; five
+# runs' MCOT moved (mixed:9 +9 %, mixed:2 -2 %), mean +0.5 %. On all 150:
+# 150 arrive, 42 runs moved, mean MCOT +0.13 %. (3.0: ADMM iterations -8 %,
+# the same runs moved.)
+RESTORE_FIRST = 1.0
 SQP_TOL_FEAS = 1e-9
 # A receding plan is free at its far end, and energy per distance falls as the
 # hopper goes faster and lower, so unconstrained previews drift step after step
@@ -143,7 +153,8 @@ class HorizonPlanner:
                                                  abandon=abandon, stall_iterations=stall,
                                                  osqp_settings=QP_SETTINGS,
                                                  coarse_eps=QP_COARSE_EPS,
-                                                 active_set_first=QP_ACTIVE_SET_FIRST))
+                                                 active_set_first=QP_ACTIVE_SET_FIRST,
+                                                 restore_first=RESTORE_FIRST))
         return self._solvers[key]
 
     def prepare(self):

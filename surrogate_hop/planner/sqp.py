@@ -658,6 +658,11 @@ class SQPSolver:
         warm start, kept only if it passes the same test. The warm start
         carries the last QP's multipliers, so that active set is the last
         QP's, which near a solution stays right. Default False.
+    restore_first : float, optional
+        A solve whose start point's l1 violation exceeds this begins with
+        the restoration QP, not the ordinary one (whose linearisation is
+        then likely inconsistent, and costs OSQP an infeasibility
+        certificate to find so). Default None: never.
 
     Attributes
     ----------
@@ -687,7 +692,7 @@ class SQPSolver:
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
                  hessian="bfgs", abandon=None, stall_iterations=None,
-                 coarse_eps=None, active_set_first=False):
+                 coarse_eps=None, active_set_first=False, restore_first=None):
         n, m = int(problem.n), int(problem.m)
         if hessian not in ("bfgs", "exact"):
             raise SurrogateHopError(f"hessian must be 'bfgs' or 'exact', got {hessian!r}")
@@ -710,6 +715,15 @@ class SQPSolver:
         self.coarse_eps = coarse_eps
         self.active_set_solves = 0   # QPs finished by the active-set solve
         self.active_set_first = bool(active_set_first)
+        if restore_first is not None:
+            try:
+                restore_first = float(restore_first)
+            except (TypeError, ValueError):
+                restore_first = math.nan
+            if not restore_first >= 0.0:
+                raise SurrogateHopError(
+                    f"restore_first must be a violation >= 0 or None, got {restore_first!r}")
+        self.restore_first = restore_first
         self.warm_active_set_solves = 0   # ... without OSQP
         self.primal_active_set_solves = 0   # ... of which by the primal method
         self._qp_stale = False   # OSQP's P and A lag behind the data arrays
@@ -1317,7 +1331,9 @@ class SQPSolver:
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
         flat = 0      # consecutive steps that left the merit where it was
         short = 0     # consecutive short steps along unfinished QPs' directions
-        restore_next = False   # start the next iteration with the restoration QP
+        # start the next iteration with the restoration QP (at the start
+        # point: if it is far from feasible, see restore_first)
+        restore_next = self.restore_first is not None and viol > self.restore_first
         last_restored = False  # the last accepted step was a restoration step
         y_restore = None       # the last restoration QP's multipliers
         while status is None:

@@ -806,10 +806,12 @@ def test_osqp_gets_the_matrices_it_missed(monkeypatch):
     np.testing.assert_allclose(p_osqp, p_ref, atol=1e-5)
 
 
-def test_short_steps_along_unfinished_qps_stop_a_multi_start(monkeypatch):
-    """Every QP reported "solved inaccurate" and every step cut to 0.5 % of
-    its QP's: a multi-start's solve stops as "stalled" after two such
-    iterations, though the merit still falls; a standalone solve goes on."""
+@pytest.mark.parametrize("finished", [False, True])
+def test_short_steps_stop_a_multi_start(monkeypatch, finished):
+    """Every step cut to 0.5 % of its QP's, along QPs that OSQP reports
+    "solved inaccurate" or solved: a multi-start's solve stops as "stalled"
+    after two such iterations, though the merit still falls; a standalone
+    solve goes on."""
     real_qp = SQPSolver._solve_qp_data
     inaccurate = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
@@ -823,7 +825,8 @@ def test_short_steps_along_unfinished_qps_stop_a_multi_start(monkeypatch):
         out = real_ls(self, x, 0.005 * p, phi0, 0.005 * slope, mu)
         return None if out is None else (0.005 * out[0],) + tuple(out[1:])
 
-    monkeypatch.setattr(SQPSolver, "_solve_qp_data", unfinished)
+    if not finished:
+        monkeypatch.setattr(SQPSolver, "_solve_qp_data", unfinished)
     monkeypatch.setattr(SQPSolver, "_line_search", short)
     cut = SQPSolver(hs071(), max_iter=30, stall_iterations=sqp.STALL_ITERATIONS).solve(HS071_START)
     assert cut.status == "stalled" and cut.iterations == sqp.STALL_ITERATIONS

@@ -191,8 +191,8 @@ solve: ``"converged"`` if the point is feasible, ``"infeasible"`` if not
 steps (ordinary or restoration) that leave the merit where it was
 (:data:`FLAT_MERIT`) in that many consecutive iterations end it as
 ``"stalled"``, at the point reached, and so do that many consecutive
-ordinary steps of at most :data:`SHORT_STEP` along the directions of QPs
-that OSQP did not finish.  Otherwise the solve stops with
+ordinary steps of at most :data:`SHORT_STEP` of their QPs' steps.
+Otherwise the solve stops with
 ``"max_iter"`` after ``max_iter`` SQP iterations.
 
 Counting
@@ -378,12 +378,18 @@ STALL_ITERATIONS = 2
 # noise), violation fixed at 1.9e-5, for 40 iterations and 0.47 s of one
 # replan; it now stops after 9.
 FLAT_MERIT = 1e-10
-# ... and so does one whose line search takes at most SHORT_STEP of the
-# steps of QPs that OSQP did not finish, in STALL_ITERATIONS consecutive
-# ordinary iterations. On stairs seed 17 a start crept on like that, each
-# QP "solved inaccurate" after 2,000 ADMM iterations and each step 0.4 % of
-# its QP's, for 35 iterations and 0.12 s of one replan. On 33 benchmark
-# runs three starts of 1,839 met this rule, none of which converged.
+# ... and so does one whose line search takes at most SHORT_STEP of its
+# QPs' steps in STALL_ITERATIONS consecutive ordinary iterations. On stairs
+# seed 17 a start crept on like that, each QP "solved inaccurate" after
+# 2,000 ADMM iterations and each step 0.4 % of its QP's, for 35 iterations
+# and 0.12 s of one replan (on 33 benchmark runs three starts of 1,839 met
+# the rule, none of which converged). The rule first held only after QPs
+# that OSQP did not finish; on mixed seed 11 a start crept on 0.1-0.2 % of
+# the steps of solved QPs (2,100 ADMM iterations each), its cost falling
+# by 1e-5 an iteration at a violation of 3.6e-5, to the 50-iteration limit:
+# 0.19 s of one replan. On the 150 benchmark terrains the rule now cuts 8
+# starts, none of which converged (5 were their replan's cheapest plan, at
+# the usable point they had reached).
 SHORT_STEP = 0.01
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
@@ -635,7 +641,7 @@ class SQPSolver:
         steps predicted to remove less than :data:`STALL_FRACTION` of the
         violation, and as ``"stalled"`` after this many consecutive
         steps that lower the merit by at most :data:`FLAT_MERIT` or
-        ordinary steps of at most :data:`SHORT_STEP` after unfinished QPs
+        ordinary steps of at most :data:`SHORT_STEP` of their QPs' steps
         (a multi-start's cuts; default: never).
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
@@ -1330,7 +1336,7 @@ class SQPSolver:
         tol_step = self.tol_step
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
         flat = 0      # consecutive steps that left the merit where it was
-        short = 0     # consecutive short steps along unfinished QPs' directions
+        short = 0     # consecutive short ordinary steps
         # start the next iteration with the restoration QP (at the start
         # point: if it is far from feasible, see restore_first)
         restore_next = self.restore_first is not None and viol > self.restore_first
@@ -1463,8 +1469,7 @@ class SQPSolver:
             phi_before = f + mu * viol_before
             flat = (flat + 1 if phi_before - (f_new + mu * viol)
                     <= FLAT_MERIT * (1.0 + abs(phi_before)) else 0)
-            short = (short + 1 if not restoring and not qp_solved
-                     and alpha <= SHORT_STEP else 0)
+            short = short + 1 if not restoring and alpha <= SHORT_STEP else 0
             # Only a solved QP's duals become the multipliers: those of an
             # unfinished ADMM can be far off, and through the Newton Hessian
             # of the next iteration they fed back (a worse QP, worse duals:

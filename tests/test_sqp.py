@@ -808,7 +808,7 @@ def test_osqp_gets_the_matrices_it_missed(monkeypatch):
 
 @pytest.mark.parametrize("finished", [False, True])
 def test_short_steps_stop_a_multi_start(monkeypatch, finished):
-    """Every step cut to 0.5 % of its QP's, along QPs that OSQP reports
+    """Every step cut to 1 % of its QP's, along QPs that OSQP reports
     "solved inaccurate" or solved: a multi-start's solve stops as "stalled"
     after two such iterations, though the merit still falls; a standalone
     solve goes on."""
@@ -822,8 +822,10 @@ def test_short_steps_stop_a_multi_start(monkeypatch, finished):
     real_ls = SQPSolver._line_search
 
     def short(self, x, p, phi0, slope, mu):
-        out = real_ls(self, x, 0.005 * p, phi0, 0.005 * slope, mu)
-        return None if out is None else (0.005 * out[0],) + tuple(out[1:])
+        # two backtracks at the 0.1 floor: alpha = 0.1 * 0.1, a hair above
+        # 0.01 in floating point, which the rule counts as 1 %
+        out = real_ls(self, x, 0.1 * 0.1 * p, phi0, 0.1 * 0.1 * slope, mu)
+        return None if out is None else (0.1 * 0.1 * out[0],) + tuple(out[1:])
 
     if not finished:
         monkeypatch.setattr(SQPSolver, "_solve_qp_data", unfinished)

@@ -389,7 +389,10 @@ FLAT_MERIT = 1e-10
 # by 1e-5 an iteration at a violation of 3.6e-5, to the 50-iteration limit:
 # 0.19 s of one replan. On the 150 benchmark terrains the rule now cuts 8
 # starts, none of which converged (5 were their replan's cheapest plan, at
-# the usable point they had reached).
+# the usable point they had reached). Steps of exactly 1 % count (two
+# backtracks at the 0.1 floor; on stones seed 36 a start took 30 of them in
+# a row, 0.17 s): 14 starts cut, none converged, the longest replan 173 ->
+# 96 ms, three runs' MCOT +0.7 % to +3.1 %, the mean +0.03 %.
 SHORT_STEP = 0.01
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
@@ -1469,7 +1472,10 @@ class SQPSolver:
             phi_before = f + mu * viol_before
             flat = (flat + 1 if phi_before - (f_new + mu * viol)
                     <= FLAT_MERIT * (1.0 + abs(phi_before)) else 0)
-            short = short + 1 if not restoring and alpha <= SHORT_STEP else 0
+            # (two backtracks at the 0.1 floor give alpha = 0.1 * 0.1, which
+            # rounds above 0.01: the rule means "at most", rounding aside)
+            short = (short + 1 if not restoring and alpha <= SHORT_STEP * (1.0 + 1e-9)
+                     else 0)
             # Only a solved QP's duals become the multipliers: those of an
             # unfinished ADMM can be far off, and through the Newton Hessian
             # of the next iteration they fed back (a worse QP, worse duals:

@@ -39,7 +39,7 @@ def _cmd_run(args):
     model = planner.make_model(args.planner, args.surrogate)
     if not args.quiet and not args.json:
         print("loading the planner's kernels (compiled on a machine's first run, "
-              "about 20 s)", file=sys.stderr)
+              "about 30 s)", file=sys.stderr)
     planner.warm_up(model)
     bar = None
     if not args.quiet and not args.json:

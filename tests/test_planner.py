@@ -223,11 +223,13 @@ def test_warm_up_loads_the_qp_kernels_in_a_fresh_process():
     """The kernels of the restoration QP (its assembly, the primal method)
     and the active-set solve are loaded by the warm-up, though its plans on
     level ground may need no restoration: otherwise a replan pays for the
-    load, or for the compilation on a fresh install."""
+    load, or for the compilation on a fresh install. So is the exact map
+    of the check and the plant."""
     code = ("from surrogate_hop.planner import make_model, qpcheck, run, sqp, warm_up\n"
             "from surrogate_hop.terrain import Terrain\n"
+            "from surrogate_hop.exact import stepmap\n"
             "kernels = (qpcheck.active_set_solve, qpcheck.primal_active_set_solve,"
-            " sqp._restoration_qp)\n"
+            " sqp._restoration_qp, stepmap.touchdown_on_blocks)\n"
             "model = make_model('surrogate')\n"
             "warm_up(model)\n"
             "print(*[len(k.signatures) for k in kernels])\n"
@@ -240,8 +242,8 @@ def test_warm_up_loads_the_qp_kernels_in_a_fresh_process():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     # loaded by the warm-up, with the signatures that a run's restoration
-    # QPs then use (no new compilation in them)
-    assert out.stdout.split() == ["1"] * 7
+    # QPs and exact steps then use (no new compilation in them)
+    assert out.stdout.split() == ["1"] * 9
 
 
 def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):

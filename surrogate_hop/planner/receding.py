@@ -112,7 +112,9 @@ def warm_up(model, limits=None):
     the start and a final one near the end, and discard the plans: the first
     replan in a process loads every numba kernel a replan calls from the
     cache (about 0.3 s), or compiles them on a fresh install, and without a
-    warm-up that time lands in the run's replans. A hopper would do this
+    warm-up that time lands in the run's replans. The exact map of the
+    check and the plant is run once too (its compilation, about 8 s on a
+    fresh install, would stall the first step). A hopper would do this
     before its first apex. Nothing carries over into later planners."""
     from ..terrain import Terrain
     terr = Terrain.flat()
@@ -123,6 +125,8 @@ def warm_up(model, limits=None):
         z = np.array([x, START["xd"], START["y"]])
         hp.plan(z, terr.crop(x, x + 4.0), terr.length, goal)
     sqp.load_kernels()   # the restoration QP's kernels, if these plans needed none
+    exact.step(np.array([START["x"], START["xd"], START["y"]]),
+               np.array([np.radians(15.0), 1.0, 1.0]), terr)
 
 
 def step_record(z0, res, plan_time, check, planner_N):

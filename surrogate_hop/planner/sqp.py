@@ -726,12 +726,13 @@ class SQPSolver:
         self.active_set_first = bool(active_set_first)
         if restore_first is not None:
             try:
-                restore_first = float(restore_first)
+                threshold = float(restore_first)
             except (TypeError, ValueError):
-                restore_first = math.nan
-            if not restore_first >= 0.0:
+                threshold = math.nan
+            if not threshold >= 0.0:
                 raise SurrogateHopError(
                     f"restore_first must be a violation >= 0 or None, got {restore_first!r}")
+            restore_first = threshold
         self.restore_first = restore_first
         self.warm_active_set_solves = 0   # ... without OSQP
         self.primal_active_set_solves = 0   # ... of which by the primal method

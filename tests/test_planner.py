@@ -219,7 +219,7 @@ def test_warm_up_leaves_the_runs_after_it_unchanged():
         assert a["control"] == b["control"] and a["next_apex"] == b["next_apex"]
 
 
-def test_warm_up_loads_the_qp_kernels_in_a_fresh_process():
+def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
     """The kernels of the restoration QP (its assembly, the primal method)
     and the active-set solve are loaded by the warm-up, though its plans on
     level ground may need no restoration: otherwise a replan pays for the

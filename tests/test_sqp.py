@@ -199,6 +199,39 @@ def test_a_qp_neither_instance_solves_is_taken_as_inconsistent(monkeypatch):
     assert events[:3] == [("adaptive", max_iter), ("fixed", max_iter), ("restoration", None)]
 
 
+def test_without_the_fixed_rho_retry_a_qp_adaptive_rho_cannot_solve_is_inconsistent(monkeypatch):
+    # As above, one adaptive-rho iteration cannot solve HS071's first QP:
+    # with fixed_rho_retry=False there is no second instance, and the
+    # restoration step follows the adaptive instance at once. (With the
+    # default 1000 iterations the solve reaches the optimum.)
+    res = SQPSolver(hs071(), fixed_rho_retry=False).solve(HS071_START)
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    monkeypatch.setattr(sqp, "ADAPTIVE_RHO_ITER", 1)
+    solver = SQPSolver(hs071(), max_iter=1, fixed_rho_retry=False)
+    assert solver.qp_fixed_rho is None
+    events = []
+    real_solve = solver.qp.solve
+
+    def recording_solve(**kw):
+        res = real_solve(**kw)
+        events.append(("adaptive", int(res.info.status_val)))
+        return res
+
+    monkeypatch.setattr(solver.qp, "solve", recording_solve)
+    restore = solver._solve_restoration_qp
+
+    def recording_restore(*args):
+        events.append(("restoration", None))
+        return restore(*args)
+
+    monkeypatch.setattr(solver, "_solve_restoration_qp", recording_restore)
+    solver.solve(HS071_START)
+    max_iter = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+    assert events[:2] == [("adaptive", max_iter), ("restoration", None)]
+    assert solver.fixed_rho_solves == 0
+
+
 def test_rosenbrock_disc_matches_slsqp():
     problem = rosenbrock_disc()
     x0 = np.array([-1.2, 1.0])

@@ -54,6 +54,15 @@ QP_ACTIVE_SET_FIRST = True
 # 150 arrive, 42 runs moved, mean MCOT +0.13 %. (3.0: ADMM iterations -8 %,
 # the same runs moved.)
 RESTORE_FIRST = 1.0
+# A QP on which OSQP's adaptive rho runs out of its 1000 iterations is taken
+# as an inconsistent linearisation at once, and the restoration step follows
+# (sqp.py, fixed_rho_retry), rather than handed to a second instance with
+# rho fixed for 3000 more (3.8 ms a QP on 12 runs). That retry paid when
+# restoration QPs went to OSQP too; now they take the primal method's 60-90
+# us. On all 150, the codes one after the other on one core, three times:
+# replan p99 -17 %, -14 %, -23 %, median within the noise, ADMM iterations
+# -19 %; one run's MCOT moved (mixed:27 +0.3 %).
+QP_FIXED_RHO_RETRY = False
 SQP_TOL_FEAS = 1e-9
 # A receding plan is free at its far end, and energy per distance falls as the
 # hopper goes faster and lower, so unconstrained previews drift step after step
@@ -154,7 +163,8 @@ class HorizonPlanner:
                                                  osqp_settings=QP_SETTINGS,
                                                  coarse_eps=QP_COARSE_EPS,
                                                  active_set_first=QP_ACTIVE_SET_FIRST,
-                                                 restore_first=RESTORE_FIRST))
+                                                 restore_first=RESTORE_FIRST,
+                                                 fixed_rho_retry=QP_FIXED_RHO_RETRY))
         return self._solvers[key]
 
     def prepare(self):

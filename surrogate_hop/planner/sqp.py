@@ -51,7 +51,8 @@ not matter.  The QP is warm-started from the part of the previous step not
 yet taken, ``(1 - alpha) p``, and the previous QP multipliers.  A QP on
 which OSQP's adaptive rho runs out of :data:`ADAPTIVE_RHO_ITER` iterations
 is solved again from the same start by a second instance with rho fixed
-(``_solve_qp_data``; the constant's comment says why).
+(``_solve_qp_data``; the constant's comment says why), unless
+``fixed_rho_retry`` is off (the planner's setting).
 
 With ``coarse_eps`` (the planner's setting), ADMM first stops at that
 coarser accuracy, without OSQP's polishing, and :mod:`.qpcheck` solves the
@@ -79,7 +80,8 @@ OSQP outcomes are handled as follows:
   finite; the line search is the judge of its quality. Only a solved QP's
   multipliers become the new estimates: after the others the previous ones
   are kept.
-* iteration limit, on both instances: as primal infeasible (below), except
+* iteration limit, on both instances (or on the adaptive one, without
+  ``fixed_rho_retry``): as primal infeasible (below), except
   for a held QP, whose step is used as above (see the comment at
   :data:`ADAPTIVE_RHO_ITER` for why).
 * primal infeasible (the linearised constraints are inconsistent): the
@@ -672,6 +674,12 @@ class SQPSolver:
         the restoration QP, not the ordinary one (whose linearisation is
         then likely inconsistent, and costs OSQP an infeasibility
         certificate to find so). Default None: never.
+    fixed_rho_retry : bool, optional
+        A QP on which adaptive rho runs out of :data:`ADAPTIVE_RHO_ITER`
+        iterations is solved again by a second instance with rho fixed
+        (default True). With False, it is taken as an inconsistent
+        linearisation at once, as one that neither instance solves is, and
+        the restoration step follows.
 
     Attributes
     ----------
@@ -680,7 +688,8 @@ class SQPSolver:
     qp_fixed_rho : osqp.OSQP or None
         The second instance, with rho fixed, for QPs on which adaptive rho
         runs out of iterations (:data:`ADAPTIVE_RHO_ITER`); None when
-        ``max_iter`` leaves it none or adaptive rho is off.
+        ``max_iter`` leaves it none, adaptive rho is off or
+        ``fixed_rho_retry`` is False.
     fixed_rho_solves : int
         QPs handed on to it, over the solver's life.
     active_set_solves : int
@@ -701,7 +710,8 @@ class SQPSolver:
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
                  hessian="bfgs", abandon=None, stall_iterations=None,
-                 coarse_eps=None, active_set_first=False, restore_first=None):
+                 coarse_eps=None, active_set_first=False, restore_first=None,
+                 fixed_rho_retry=True):
         n, m = int(problem.n), int(problem.m)
         if hessian not in ("bfgs", "exact"):
             raise SurrogateHopError(f"hessian must be 'bfgs' or 'exact', got {hessian!r}")
@@ -734,6 +744,7 @@ class SQPSolver:
                     f"restore_first must be a violation >= 0 or None, got {restore_first!r}")
             restore_first = threshold
         self.restore_first = restore_first
+        self.fixed_rho_retry = bool(fixed_rho_retry)
         self.warm_active_set_solves = 0   # ... without OSQP
         self.primal_active_set_solves = 0   # ... of which by the primal method
         self._qp_stale = False   # OSQP's P and A lag behind the data arrays
@@ -856,7 +867,7 @@ class SQPSolver:
                       dict(eps_abs=self.coarse_eps, eps_rel=self.coarse_eps, polishing=False))
             self.qp.setup(P, self._q, A, np.full(m + n, -1.0),
                           np.full(m + n, 1.0), **dict(settings, max_iter=adaptive, **coarse))
-            if adaptive < total:
+            if adaptive < total and self.fixed_rho_retry:
                 self.qp_fixed_rho = osqp.OSQP()
                 self.qp_fixed_rho.setup(P, self._q, A, np.full(m + n, -1.0),
                                         np.full(m + n, 1.0),

@@ -174,14 +174,14 @@ def test_qps_cut_short_by_adaptive_rho_are_finished_with_rho_fixed(monkeypatch):
     assert SQPSolver(hs071(), osqp_settings={"adaptive_rho": False}).qp_fixed_rho is None
 
 
-def test_a_qp_neither_instance_solves_is_taken_as_inconsistent(monkeypatch):
-    # Two ADMM iterations in all, one per instance, cannot solve HS071's first
-    # QP, which is consistent: the iteration must not step on the unfinished
-    # ADMM point but take the restoration step, as for an infeasible QP.
-    monkeypatch.setattr(sqp, "ADAPTIVE_RHO_ITER", 1)
-    solver = SQPSolver(hs071(), max_iter=1, osqp_settings={"max_iter": 2})
+def _qp_events(monkeypatch, solver):
+    """Solve HS071 from its start, recording each OSQP instance's solves
+    (name, status) and each restoration QP, in order."""
     events = []
     for name, qp in (("adaptive", solver.qp), ("fixed", solver.qp_fixed_rho)):
+        if qp is None:
+            continue
+
         def recording_solve(qp_solve=qp.solve, name=name, **kw):
             res = qp_solve(**kw)
             events.append((name, int(res.info.status_val)))
@@ -195,6 +195,16 @@ def test_a_qp_neither_instance_solves_is_taken_as_inconsistent(monkeypatch):
 
     monkeypatch.setattr(solver, "_solve_restoration_qp", recording_restore)
     solver.solve(HS071_START)
+    return events
+
+
+def test_a_qp_neither_instance_solves_is_taken_as_inconsistent(monkeypatch):
+    # Two ADMM iterations in all, one per instance, cannot solve HS071's first
+    # QP, which is consistent: the iteration must not step on the unfinished
+    # ADMM point but take the restoration step, as for an infeasible QP.
+    monkeypatch.setattr(sqp, "ADAPTIVE_RHO_ITER", 1)
+    solver = SQPSolver(hs071(), max_iter=1, osqp_settings={"max_iter": 2})
+    events = _qp_events(monkeypatch, solver)
     max_iter = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
     assert events[:3] == [("adaptive", max_iter), ("fixed", max_iter), ("restoration", None)]
 
@@ -210,23 +220,7 @@ def test_without_the_fixed_rho_retry_a_qp_adaptive_rho_cannot_solve_is_inconsist
     monkeypatch.setattr(sqp, "ADAPTIVE_RHO_ITER", 1)
     solver = SQPSolver(hs071(), max_iter=1, fixed_rho_retry=False)
     assert solver.qp_fixed_rho is None
-    events = []
-    real_solve = solver.qp.solve
-
-    def recording_solve(**kw):
-        res = real_solve(**kw)
-        events.append(("adaptive", int(res.info.status_val)))
-        return res
-
-    monkeypatch.setattr(solver.qp, "solve", recording_solve)
-    restore = solver._solve_restoration_qp
-
-    def recording_restore(*args):
-        events.append(("restoration", None))
-        return restore(*args)
-
-    monkeypatch.setattr(solver, "_solve_restoration_qp", recording_restore)
-    solver.solve(HS071_START)
+    events = _qp_events(monkeypatch, solver)
     max_iter = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
     assert events[:2] == [("adaptive", max_iter), ("restoration", None)]
     assert solver.fixed_rho_solves == 0

@@ -204,12 +204,19 @@ def _kkt_holds(Ps, q, J, l, u, side, x, y, tol):
 
 
 @njit(cache=True)
-def _dense(P, jd, jac_rows, jac_cols, m, n):
-    """The dense Jacobian J (m, n) from its values, and P made symmetric
-    from its upper triangle (the only part read, as OSQP does)."""
+def dense_jacobian(jd, jac_rows, jac_cols, m, n):
+    """The dense Jacobian (m, n) from its values on the pattern."""
     J = np.zeros((m, n))
     for k in range(jd.size):
         J[jac_rows[k], jac_cols[k]] = jd[k]
+    return J
+
+
+@njit(cache=True)
+def _dense(P, jd, jac_rows, jac_cols, m, n):
+    """The dense Jacobian J (m, n) from its values, and P made symmetric
+    from its upper triangle (the only part read, as OSQP does)."""
+    J = dense_jacobian(jd, jac_rows, jac_cols, m, n)
     Ps = np.empty((n, n))
     for i in range(n):
         for j in range(i, n):

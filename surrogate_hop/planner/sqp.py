@@ -218,8 +218,8 @@ from numba import njit
 from scipy import sparse
 
 from ..errors import SurrogateHopError
-from . import qpcheck
-from .qpcheck import active_set_solve, primal_active_set_solve
+from .qpcheck import (active_set_solve, dense_jacobian, load_kernels as load_qp_kernels,
+                      primal_active_set_solve)
 
 # --- OSQP -------------------------------------------------------------------
 # osqp >= 1.0 setting names (0.6 called polishing "polish").  The SQP's
@@ -477,10 +477,10 @@ def _convexify(H, jd, jac_rows, jac_cols, eq_mask, rho, curvature_floor, B):
     """
     n = H.shape[0]
     m = eq_mask.size
-    J = np.zeros((m, n))
-    for k in range(jd.size):
-        if eq_mask[jac_rows[k]]:
-            J[jac_rows[k], jac_cols[k]] = jd[k]
+    J = dense_jacobian(jd, jac_rows, jac_cols, m, n)
+    for i in range(m):
+        if not eq_mask[i]:
+            J[i, :] = 0.0
     JtJ = J.T @ J
     Hs = 0.5 * (H + H.T)
     has_eq = eq_mask.any()
@@ -511,9 +511,7 @@ def _restoration_qp(jd, jac_rows, jac_cols, eq_mask, reg, l, u, P, q):
     """
     n = q.size
     m = eq_mask.size
-    J = np.zeros((m, n))
-    for k in range(jd.size):
-        J[jac_rows[k], jac_cols[k]] = jd[k]
+    J = dense_jacobian(jd, jac_rows, jac_cols, m, n)
     P[:, :] = 0.0
     q[:] = 0.0
     for i in range(m):
@@ -549,7 +547,7 @@ def load_kernels():
     idx = np.zeros(1, dtype=np.int64)
     _restoration_qp(np.ones(1), idx, idx, np.ones(m, dtype=np.bool_), RESTORATION_REG,
                     l, u, P, q)
-    return qpcheck.load_kernels()
+    return load_qp_kernels()
 
 
 @dataclass

@@ -536,6 +536,20 @@ def _restoration_qp(jd, jac_rows, jac_cols, eq_mask, reg, l, u, P, q):
         P[a, a] += reg * d
 
 
+def _optional_number(value, name, what, valid):
+    """``value`` as a float, or None; a SurrogateHopError naming ``name``
+    and ``what`` it must be unless ``valid(float)`` holds."""
+    if value is None:
+        return None
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not valid(number):
+        raise SurrogateHopError(f"{name} must be {what} or None, got {value!r}")
+    return number
+
+
 def load_kernels():
     """Load (or, on a fresh install, compile) the numba kernels that a
     solve may call only on some problems: the restoration QP's assembly and
@@ -720,28 +734,12 @@ class SQPSolver:
         self.second_order_correction = True
         self.soc_accepted = 0   # second-order corrections that were taken
         self.stall_iterations = stall_iterations
-        if coarse_eps is not None:
-            try:
-                eps = float(coarse_eps)
-            except (TypeError, ValueError):
-                eps = math.nan
-            if not (math.isfinite(eps) and eps > 0):
-                raise SurrogateHopError(
-                    f"coarse_eps must be a positive number or None, got {coarse_eps!r}")
-            coarse_eps = eps
-        self.coarse_eps = coarse_eps
+        self.coarse_eps = _optional_number(coarse_eps, "coarse_eps", "a positive number",
+                                           lambda v: math.isfinite(v) and v > 0)
         self.active_set_solves = 0   # QPs finished by the active-set solve
         self.active_set_first = bool(active_set_first)
-        if restore_first is not None:
-            try:
-                threshold = float(restore_first)
-            except (TypeError, ValueError):
-                threshold = math.nan
-            if not threshold >= 0.0:
-                raise SurrogateHopError(
-                    f"restore_first must be a violation >= 0 or None, got {restore_first!r}")
-            restore_first = threshold
-        self.restore_first = restore_first
+        self.restore_first = _optional_number(restore_first, "restore_first",
+                                              "a violation >= 0", lambda v: v >= 0.0)
         self.fixed_rho_retry = bool(fixed_rho_retry)
         self.warm_active_set_solves = 0   # ... without OSQP
         self.primal_active_set_solves = 0   # ... of which by the primal method
@@ -1025,7 +1023,8 @@ class SQPSolver:
         ADMM pair, finishes the QP if its result passes; if not, ADMM goes
         on from where it stopped, to the full accuracy. If adaptive rho runs
         out of iterations, the QP is solved again with rho fixed
-        (:data:`ADAPTIVE_RHO_ITER`). ``polish=False`` skips OSQP's polishing.
+        (:data:`ADAPTIVE_RHO_ITER`), unless ``fixed_rho_retry`` is off.
+        ``polish=False`` skips OSQP's polishing.
         ``p_feasible``: a point known to satisfy the QP's rows; with
         ``active_set_first``, a warm start whose active set fails is
         followed by the primal active-set method from it

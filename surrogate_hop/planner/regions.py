@@ -33,26 +33,30 @@ CLEARANCE_REACH = 1.5        # blocks this far before a foothold's block can be 
 
 
 def block_tops_of(view, intervals):
-    """Block top [x_left, x_right] under each safe interval."""
+    """Block top [x_left, x_right, height] under each safe interval."""
     blocks = view.blocks
-    tops = np.empty((intervals.shape[0], 3))
-    for k, (a, b) in enumerate(intervals):
-        j = int(np.searchsorted(blocks[:, 0], 0.5 * (a + b), side="right") - 1)
-        tops[k] = blocks[j]
-    return tops
+    mid = 0.5 * (intervals[:, 0] + intervals[:, 1])
+    return blocks[np.searchsorted(blocks[:, 0], mid, side="right") - 1]
 
 
-def first_foothold_range(z0, height, limits, v_range):
-    """Where the first foot can land on a top at ``height``, from apex z0."""
-    x0, xd0, y0 = z0
+def _theta_grid(limits):
+    """cos and sin of the seven leg angles first_foothold_range tries."""
     th = np.linspace(limits.theta[0], limits.theta[1], 7)
-    drop = y0 - height - np.cos(th)
+    return np.cos(th), np.sin(th)
+
+
+def first_foothold_range(z0, height, limits, v_range, theta_grid=None):
+    """Where the first foot can land on a top at ``height``, from apex z0
+    (``theta_grid``: :func:`_theta_grid` of ``limits``, if at hand)."""
+    x0, xd0, y0 = z0
+    cos_th, sin_th = theta_grid if theta_grid is not None else _theta_grid(limits)
+    drop = y0 - height - cos_th
     ok = drop > 0.5 * v_range[0] ** 2
     if not ok.any():
         return None
     v = np.sqrt(2 * np.minimum(drop[ok], 0.5 * v_range[1] ** 2))
-    reach = x0 + xd0 * v + np.sin(th[ok])
-    return reach.min() - 0.05, reach.max() + 0.05
+    reach = x0 + xd0 * v + sin_th[ok]
+    return float(reach.min()) - 0.05, float(reach.max()) + 0.05
 
 
 def sequences(z0, view, N, x_end, limits, v_range):
@@ -67,42 +71,49 @@ def sequences(z0, view, N, x_end, limits, v_range):
     safe = view.safe_intervals()
     if safe.shape[0] == 0:
         return []
-    tops = block_tops_of(view, safe)
+    # Python floats: this runs at every replan, on a handful of intervals
+    heights = block_tops_of(view, safe)[:, 2].tolist()
+    safe = safe.tolist()
+    grid = _theta_grid(limits)
+    reach_at = {}      # first-foothold reach by the height of the top
+    spacing_lo, spacing_hi = FOOT_SPACING
+    x_last = x_end - LAST_FOOT_TO_APEX[1]   # the last apex reaches x_end
     found = []
 
     def extend(seq, ranges):
         i = len(seq)
         if i == N:
-            lo, hi = ranges[-1]
-            ok = hi >= x_end - LAST_FOOT_TO_APEX[1]   # the last apex reaches x_end
-            if ok:
-                found.append((tuple(seq), np.array(ranges)))
+            if ranges[-1][1] >= x_last:
+                found.append((tuple(seq), ranges))
             return
         start = seq[-1] if seq else 0
-        for k in range(start, safe.shape[0]):
+        for k in range(start, len(safe)):
             a, b = safe[k]
             if i == 0:
-                reach = first_foothold_range(z0, tops[k, 2], limits, v_range)
+                if heights[k] not in reach_at:
+                    reach_at[heights[k]] = first_foothold_range(z0, heights[k], limits,
+                                                                v_range, grid)
+                reach = reach_at[heights[k]]
                 if reach is None:
                     continue
                 lo, hi = max(a, reach[0]), min(b, reach[1])
             else:
                 plo, phi = ranges[-1]
-                lo, hi = max(a, plo + FOOT_SPACING[0]), min(b, phi + FOOT_SPACING[1])
+                lo, hi = max(a, plo + spacing_lo), min(b, phi + spacing_hi)
             if lo <= hi:
                 extend(seq + [k], ranges + [(lo, hi)])
-            if a > (ranges[-1][1] + FOOT_SPACING[1] if ranges else np.inf):
+            if ranges and a > ranges[-1][1] + spacing_hi:
                 break
 
     extend([], [])
     pruned = []
     for seq, ranges in found:
-        r = ranges.copy()
+        r = [list(pair) for pair in ranges]
         for i in range(N - 2, -1, -1):  # backward pass: room for the next foothold
-            r[i, 0] = max(r[i, 0], r[i + 1, 0] - FOOT_SPACING[1])
-            r[i, 1] = min(r[i, 1], r[i + 1, 1] - FOOT_SPACING[0])
-        if np.all(r[:, 0] <= r[:, 1]):
-            pruned.append((seq, r))
+            r[i][0] = max(r[i][0], r[i + 1][0] - spacing_hi)
+            r[i][1] = min(r[i][1], r[i + 1][1] - spacing_lo)
+        if all(lo <= hi for lo, hi in r):
+            pruned.append((seq, np.array(r)))
     pruned.sort(key=lambda s: s[0])
     return pruned[:MAX_SEQUENCES]
 
@@ -115,7 +126,8 @@ def cold_start(z0, view, N, x_end, ranges, v_range, final_state=None):
     ideal = x0 + (np.arange(N) + 0.5) * (x_end - x0) / N
     feet = np.clip(ideal, ranges[:, 0], ranges[:, 1])
     for i in range(1, N):  # keep the spacing envelope after clipping
-        feet[i] = np.clip(max(feet[i], feet[i - 1] + 1.0), ranges[i, 0], ranges[i, 1])
+        lo, hi = ranges[i]
+        feet[i] = min(max(feet[i], feet[i - 1] + 1.0, lo), hi)
     apex_x = np.empty(N)
     apex_x[:-1] = 0.5 * (feet[:-1] + feet[1:])
     apex_x[-1] = max(x_end, feet[-1] + 0.6)
@@ -151,13 +163,12 @@ def clearances(view, seq, x0):
     where that is decided.
     """
     safe = view.safe_intervals()[list(seq)]
-    tops = block_tops_of(view, safe)
-    blocks = view.blocks
+    tops = block_tops_of(view, safe).tolist()
+    right_ends = view.blocks[:, 1:].tolist()    # (x_right, height) of each block
     out = np.empty((len(seq), 2))
     for i, (xl, xr, h) in enumerate(tops):
-        start = max(xl - CLEARANCE_REACH, x0 if i == 0 else safe[i - 1, 0])
-        before = blocks[(blocks[:, 1] <= xl + 1e-12) & (blocks[:, 1] > start)]
-        H = before[:, 2].max() if before.shape[0] else -np.inf
+        start = max(xl - CLEARANCE_REACH, x0 if i == 0 else float(safe[i - 1, 0]))
+        H = max((hb for xb, hb in right_ends if start < xb <= xl + 1e-12), default=-np.inf)
         out[i] = (xl, H if H > h else -np.inf)
     return out
 

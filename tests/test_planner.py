@@ -5,12 +5,13 @@ import subprocess
 import sys
 
 import numpy as np
+import osqp
 import pytest
 
 from surrogate_hop.planner import regions
 from surrogate_hop.planner.check import EXECUTABLE, FINAL_TOLERANCE, foothold_is_safe
 from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
-                                           FINAL_EARLY, RELAXED_BAND_SCALE,
+                                           FINAL_EARLY, QP_ADMM_LIMITS, RELAXED_BAND_SCALE,
                                            TERMINAL_REACH, TERMINAL_SPEED_BAND,
                                            HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
@@ -310,7 +311,16 @@ def assert_arrived_safely(res, terr):
 
 
 @pytest.mark.parametrize("kind", ["stones", "stairs", "mixed"])
-def test_surrogate_planner_arrives_on_several_seeds(kind):
+def test_surrogate_planner_arrives_on_several_seeds(kind, monkeypatch):
+    per_solve = []   # ADMM iterations of every OSQP call
+    real_solve = osqp.OSQP.solve
+
+    def solve(self, *args, **kwargs):
+        res = real_solve(self, *args, **kwargs)
+        per_solve.append(res.info.iter)
+        return res
+
+    monkeypatch.setattr(osqp.OSQP, "solve", solve)
     admm = sqp_iterations = 0
     for seed in (1, 2):
         terr = Terrain.generate(kind, seed=seed)
@@ -322,6 +332,9 @@ def test_surrogate_planner_arrives_on_several_seeds(kind):
     # finish most QPs after few ADMM iterations or none. These runs take
     # 85-150 per SQP iteration; before them, 350-490.
     assert admm <= 250 * sqp_iterations
+    # and no QP gets more ADMM iterations than the planner allows (with
+    # OSQP's default 4000, less the fixed-rho share, QPs here ran to 1000)
+    assert per_solve and max(per_solve) <= QP_ADMM_LIMITS["max_iter"]
 
 
 def test_preview_of_six_crosses_stepping_stones_seed_9():

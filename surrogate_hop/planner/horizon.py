@@ -63,6 +63,20 @@ RESTORE_FIRST = 1.0
 # replan p99 -17 %, -14 %, -23 %, median within the noise, ADMM iterations
 # -19 %; one run's MCOT moved (mixed:27 +0.3 %).
 QP_FIXED_RHO_RETRY = False
+# ADMM's budget per QP in the receding planner (the baseline's larger QPs
+# keep OSQP_DEFAULTS): a QP still unsolved after 300 ADMM iterations is
+# taken as inconsistent (above), and adaptive rho may adapt every 10
+# iterations instead of OSQP's 50. A planner QP that ADMM solves at all
+# is usually solved well within 300, and the default interval left many
+# warm-started QPs, which need a few dozen iterations, at the rho they
+# started with. On seeds 0-9, the codes one after the other on one core,
+# four times: replan p99 -14 %, -14 %, -23 %, -14 %, the longest replan
+# 66-76 -> 25-31 ms, median within the noise (-8 % to +6 %), ADMM
+# iterations -31 %, SQP iterations unchanged, four runs' MCOT moved (mean
+# +0.1 %). Either change alone did less: 300 at interval 50 kept p99 and
+# the longest replan where they were; interval 10 at 1000 cut the longest
+# replan but not p99; 200 at 10 cut p99 as much, the longest replan less.
+QP_ADMM_LIMITS = {"max_iter": 300, "adaptive_rho_interval": 10}
 SQP_TOL_FEAS = 1e-9
 # A receding plan is free at its far end, and energy per distance falls as the
 # hopper goes faster and lower, so unconstrained previews drift step after step
@@ -157,10 +171,11 @@ class HorizonPlanner:
         if key not in self._solvers:
             nlp = HorizonNLP(N, self.model, self.limits, terminal)
             max_iter, abandon, stall = BUDGET_FIRST   # reset before every solve
+            settings = dict(QP_SETTINGS, **QP_ADMM_LIMITS)
             self._solvers[key] = (nlp, SQPSolver(nlp, max_iter=max_iter, tol_opt=SQP_TOL_OPT,
                                                  tol_feas=SQP_TOL_FEAS, hessian=SQP_HESSIAN,
                                                  abandon=abandon, stall_iterations=stall,
-                                                 osqp_settings=QP_SETTINGS,
+                                                 osqp_settings=settings,
                                                  coarse_eps=QP_COARSE_EPS,
                                                  active_set_first=QP_ACTIVE_SET_FIRST,
                                                  restore_first=RESTORE_FIRST,

@@ -111,7 +111,17 @@ ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2
 # metre of that stretch is in view. (2 m leaves none: most final plans then
 # fail, 84 of 150 runs arrived.)
 FINAL_EARLY = 1.0
-TERMINAL_REACH = 1.0   # a receding plan may end this far past the last safe foothold it sees
+# A receding plan whose preview ends in a ditch (or on a block it cuts
+# short) ends this far past the last safe foothold it sees (problems()).
+# On the 150 benchmark terrains, with the planner of 2026-12-14 (the value
+# 1.0 dates from the first planner): 0.5, 0.6, 0.7, 0.8 and 1.0 arrived on
+# 149, 150, 150, 149 and 150, mean MCOT 0.3085, 0.3087, 0.3088, 0.3092 and
+# 0.3106. At 0.7 against 1.0, 80 runs moved, all on stones and mixed
+# terrain (stairs have no ditch), 23 by more than 2 % down and 6 by more
+# than 2 % up; the mean on stones -1.2 %. A plan that ends nearer the last
+# foothold it can see does not buy its cheap apexes with a fast, low last
+# one that the next, unseen stone then has to pay for.
+TERMINAL_REACH = 0.7
 SQP_HESSIAN = "exact"  # Newton-SQP on the model's second derivatives (see nlp.py)
 
 

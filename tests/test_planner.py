@@ -12,7 +12,8 @@ from surrogate_hop.planner import regions
 from surrogate_hop.planner.check import EXECUTABLE, FINAL_TOLERANCE, foothold_is_safe
 from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
                                            FINAL_EARLY, QP_ADMM_LIMITS, RELAXED_BAND_SCALE,
-                                           TERMINAL_REACH, TERMINAL_SPEED_BAND,
+                                           TERMINAL_HEIGHT_BAND, TERMINAL_REACH,
+                                           TERMINAL_SPEED_BAND,
                                            HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
 from surrogate_hop.planner.nlp import (FINAL, NR, R_CLR, RECEDING, THETA, X, XC, HorizonNLP,
@@ -436,6 +437,10 @@ def test_plan_keeps_apexes_in_the_band_and_ends_near_the_goal_speed():
     assert 1.1 - below - tol <= apexes[-1, 1] <= 1.1 + above + tol
     ground = terr.smooth_height(apexes[1:, 0])
     assert np.all(apexes[1:, 2] - ground >= 1.2 - APEX_HEIGHT_BAND - tol)
+    # the last one back at the start's height above the ground; the band
+    # lets the others lower (energy per distance falls as they do)
+    assert apexes[-1, 2] - ground[-1] >= 1.2 - TERMINAL_HEIGHT_BAND - tol
+    assert np.min(apexes[1:-1, 2] - ground[:-1]) < 1.2 - TERMINAL_HEIGHT_BAND - 0.01
 
 
 def test_relaxed_plan_keeps_to_the_widened_band():

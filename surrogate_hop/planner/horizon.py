@@ -86,10 +86,26 @@ SQP_TOL_FEAS = 1e-9
 # one preview) is out of reach. Every planned apex is therefore kept in a band
 # around the start state: speed within APEX_SPEED_BAND of the goal speed and
 # height above the ground under it at least the start's less APEX_HEIGHT_BAND.
-# (On the 150 benchmark terrains: 0.25 128 arrived, 0.2 134, 0.175 132 and
-# 0.15 131; the MCOT rises as the band narrows, +0.4 % at 0.2, +2.6 % at 0.15.)
+# (Speed band, on the 150 benchmark terrains with the planner of 2026-12-13:
+# 0.25 128 arrived, 0.2 134, 0.175 132 and 0.15 131; the MCOT rises as the
+# band narrows, +0.4 % at 0.2, +2.6 % at 0.15.)
 APEX_SPEED_BAND = 0.2
-APEX_HEIGHT_BAND = 0.1
+# The last apex of a receding plan, like its speed (below), comes back: to at
+# least the start's height above the ground, less TERMINAL_HEIGHT_BAND. A
+# plan may dip as low as the band allows where that is cheap, but it must
+# show the way back to the start's gait within its preview, so no preview
+# ends in a low, fast state that the next cannot recover from. With that
+# terminal floor the band's floor could go down from 0.1 to 0.2, which at
+# the start apex of the benchmarks (y = 1.2) is the leg length. On 450
+# terrains (seeds 0-149 of each kind, 2026-12-14): all 450 arrive before and
+# after, mean MCOT 0.3089 -> 0.2609 (-15.5 %; seeds 0-49, 50-99, 100-149:
+# 0.3088 -> 0.2605, 0.3079 -> 0.2616, 0.3099 -> 0.2606). On seeds 0-49:
+# floor 0.2 without the terminal floor, or with it at 0.1, 149 arrived
+# (mixed:32 rode the band's low, fast corner into its last ditches: no
+# plan); 0.18 150 (0.2667); 0.22 137 and 0.25 122, their apexes below the
+# leg length; floor 0.12 without the terminal floor 150 (0.2960), 0.15 149.
+APEX_HEIGHT_BAND = 0.2
+TERMINAL_HEIGHT_BAND = 0.0
 # The last apex of a receding plan ends nearer the goal speed still, and not
 # below it: (below, above) the goal speed. Without an upper side, plans ride
 # the top of the band (energy per distance falls with speed) and the final
@@ -249,6 +265,7 @@ class HorizonPlanner:
         below, above = (scale * b for b in TERMINAL_SPEED_BAND)
         return {"xd_band": (goal[0] - speed, goal[0] + speed),
                 "y_rel_min": goal[2] - scale * APEX_HEIGHT_BAND,
+                "y_rel_last_min": goal[2] - scale * TERMINAL_HEIGHT_BAND,
                 "xd_last_band": (goal[0] - below, goal[0] + above)}
 
     def _shifted(self, N, terminal, target):

@@ -46,7 +46,8 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
                 preview ends in a ditch, a little past its last safe
                 foothold instead: TERMINAL_REACH in horizon.py),
                 the last apex's speed at or a little above the goal speed
-                (TERMINAL_SPEED_BAND in horizon.py),
+                and its height back at the start's above the ground
+                (TERMINAL_SPEED_BAND, TERMINAL_HEIGHT_BAND in horizon.py),
                 or, where the preview reaches the end, x_N >= D,
                 xd_N = xd_goal, y_N = y_goal (from 1 m before the preview
                 reaches D, FINAL_EARLY in horizon.py: MODEL.md waits for the
@@ -444,6 +445,9 @@ class HorizonNLP:
         rows = NR * np.arange(self.N) + R_APEX
         self.cl[rows] = target.get("y_rel_min", -np.inf)
         self.cu[rows] = np.inf
+        if self.terminal == RECEDING and "y_rel_last_min" in target:
+            r = rows[-1]
+            self.cl[r] = max(self.cl[r], target["y_rel_last_min"])
 
     # -- evaluation ----------------------------------------------------------------
     def evaluate(self, w):

@@ -136,7 +136,9 @@ FINAL_EARLY = 1.0
 # terrain (stairs have no ditch), 23 by more than 2 % down and 6 by more
 # than 2 % up; the mean on stones -1.2 %. A plan that ends nearer the last
 # foothold it can see does not buy its cheap apexes with a fast, low last
-# one that the next, unseen stone then has to pay for.
+# one that the next, unseen stone then has to pay for. (With the apex
+# height floor below at 0.2 and the terminal height floor: 0.7 and 1.0
+# arrive on 150 and 149 (mixed:36), mean MCOT 0.2605 and 0.2607.)
 TERMINAL_REACH = 0.7
 SQP_HESSIAN = "exact"  # Newton-SQP on the model's second derivatives (see nlp.py)
 

@@ -133,12 +133,13 @@ def _cmd_compare(args):
     result = compare.compare(terrains, args.scipy_replans, progress=log)
     text = compare.format_tables(result)
     print(text)
-    with open(os.path.join(args.out, "compare.json"), "w") as fh:
+    paths = [os.path.join(args.out, name) for name in ("compare.json", "compare.md")]
+    with open(paths[0], "w") as fh:
         json.dump(result, fh, indent=1)
-    with open(os.path.join(args.out, "compare.md"), "w") as fh:
+    with open(paths[1], "w") as fh:
         fh.write(text + "\n")
     fig = compare.figure(result, os.path.join(args.out, "compare.png"))
-    print(f"\nwrote {os.path.join(args.out, 'compare.json')}, compare.md, {fig}")
+    print(f"\nwrote {', '.join(paths + [fig])}")
     return 0
 
 

@@ -524,6 +524,37 @@ def test_restoration_qp_kernel_matches_its_definition():
     assert 0 < violated.sum() - eq.sum() < m - eq.sum()   # some rows of each kind
 
 
+
+def test_loop_kernels_give_numpys_bits():
+    """J'v, J p, the l1 violation and the relative feasibility, each a numba
+    kernel, against numpy: the same bits, so the kernels leave the iterates
+    as they were (the violation's sum is numpy's pairwise summation, whose
+    blocks change at 8 and 128 entries)."""
+    rng = np.random.default_rng(3)
+    for m in (1, 7, 8, 9, 34, 127, 128, 129, 300):
+        n = 16
+        rows, cols = np.nonzero(rng.random((m, n)) < 0.4)
+        jd = rng.normal(size=rows.size) * 10.0 ** rng.uniform(-6, 6, rows.size)
+        v, p = rng.normal(size=m), rng.normal(size=n)
+        assert np.array_equal(sqp._jt_kernel(jd, rows, cols, v, n),
+                              np.bincount(cols, weights=jd * v[rows], minlength=n))
+        assert np.array_equal(sqp._jp_kernel(jd, rows, cols, p, m),
+                              np.bincount(rows, weights=jd * p[cols], minlength=m))
+        J = np.zeros((m, n))
+        J[rows, cols] = jd
+        np.testing.assert_allclose(sqp._jt_kernel(jd, rows, cols, v, n), J.T @ v,
+                                   rtol=1e-12, atol=1e-12 * np.abs(J).max())
+        c = rng.normal(size=m) * 10.0 ** rng.uniform(-8, 4, m)
+        cl = np.where(rng.random(m) < 0.3, -np.inf, rng.normal(size=m))
+        cu = np.where(rng.random(m) < 0.3, np.inf, cl + np.abs(rng.normal(size=m)))
+        cu[:m // 4] = cl[:m // 4]                 # equality rows
+        excess = np.maximum(np.maximum(cl - c, c - cu), 0.0)
+        assert sqp._violation_kernel(cl, cu, c) == np.add.reduce(excess)
+        iscale_l = 1.0 / (1.0 + np.minimum(np.abs(cl), 1e300))
+        iscale_u = 1.0 / (1.0 + np.minimum(np.abs(cu), 1e300))
+        rel = max(float(np.maximum((cl - c) * iscale_l, (c - cu) * iscale_u).max()), 0.0)
+        assert sqp._feasibility_kernel(cl, cu, iscale_l, iscale_u, c) == rel
+
 def test_inconsistent_constraints_report_infeasible():
     # x0 >= 1 and x0 <= 0 cannot both hold: the QP is infeasible and the
     # restoration step (to x0 = 0.5, where the l1 violation is the same)

@@ -314,10 +314,9 @@ _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
 _ORDINARY, _RESTORE, _HOLD = 0, 1, 2
 
 # Hot-loop idiom, measured at n = 20: the ndarray methods (.dot, .max, .take)
-# and the bare np.add.reduce skip numpy's Python-level dispatch, which costs
-# more than the arithmetic itself at these sizes (e.g. a.dot(a) 0.3 us,
-# a @ a 0.55 us, np.max(a) 1.8 us, a.max() 0.75 us).
-_add_reduce = np.add.reduce
+# skip numpy's Python-level dispatch, which costs more than the arithmetic
+# itself at these sizes (e.g. a.dot(a) 0.3 us, a @ a 0.55 us, np.max(a)
+# 1.8 us, a.max() 0.75 us); what still cost more is in kernels below.
 
 # --- globalisation ----------------------------------------------------------
 ARMIJO_SLOPE = 1e-4        # fraction of the predicted merit decrease required
@@ -548,6 +547,107 @@ def _optional_number(value, name, what, valid):
     if not valid(number):
         raise SurrogateHopError(f"{name} must be {what} or None, got {value!r}")
     return number
+
+
+# --- the loop's small measures, one kernel each -------------------------------
+# Each replaced a few numpy calls whose dispatch cost more than their
+# arithmetic (2-4 us a call, 30,000 calls in 30 benchmark runs). They give
+# the same bits as the numpy they replaced: J'v and J p accumulate in the
+# order of the Jacobian's entries, as np.bincount did, and the violation's
+# sum is numpy's pairwise summation (_pairwise_sum), so the iterates did not
+# change.
+
+@njit(cache=True)
+def _jt_kernel(jd, jac_rows, jac_cols, v, n):
+    """``J' v`` from the Jacobian values, shape (n,)."""
+    out = np.zeros(n)
+    for k in range(jd.size):
+        out[jac_cols[k]] += jd[k] * v[jac_rows[k]]
+    return out
+
+
+@njit(cache=True)
+def _jp_kernel(jd, jac_rows, jac_cols, p, m):
+    """``J p`` from the Jacobian values, shape (m,)."""
+    out = np.zeros(m)
+    for k in range(jd.size):
+        out[jac_rows[k]] += jd[k] * p[jac_cols[k]]
+    return out
+
+
+@njit(cache=True)
+def _block_sum(a, lo, n):
+    """``a[lo:lo + n].sum()`` for n <= 128 as numpy sums it: in order below
+    8 entries, else in eight interleaved partial sums."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r = a[lo:lo + 8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += a[lo + i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def _pairwise_sum(a, lo, n):
+    """``a[lo:lo + n].sum()`` exactly as numpy sums a contiguous float64
+    array: blocks of up to 128 (:func:`_block_sum`), halves (rounded down
+    to a multiple of 8) summed pairwise above that. numpy recurses; this
+    walks the same tree with a stack (numba's cache does not survive a
+    recursive kernel: loaded in a second process, it crashed)."""
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    los = np.empty(128, dtype=np.int64)    # nodes to visit (a depth of 128
+    ns = np.empty(128, dtype=np.int64)     # halvings is far beyond any n)
+    seen = np.zeros(128, dtype=np.bool_)
+    values = np.empty(128)                 # sums of the nodes done
+    los[0], ns[0] = lo, n
+    top, done = 1, 0
+    while top:
+        t = top - 1
+        if ns[t] <= 128:
+            values[done] = _block_sum(a, los[t], ns[t])
+            done += 1
+            top -= 1
+        elif seen[t]:            # both halves done, the left one first
+            values[done - 2] = values[done - 2] + values[done - 1]
+            done -= 1
+            top -= 1
+        else:
+            seen[t] = True
+            half = ns[t] // 2
+            half -= half % 8
+            los[top], ns[top], seen[top] = los[t] + half, ns[t] - half, False
+            los[top + 1], ns[top + 1], seen[top + 1] = los[t], half, False
+            top += 2
+    return values[0]
+
+
+@njit(cache=True)
+def _violation_kernel(cl, cu, c):
+    """``sum_i max(0, cl_i - c_i, c_i - cu_i)``."""
+    v = np.empty(c.size)
+    for i in range(c.size):
+        v[i] = max(max(cl[i] - c[i], c[i] - cu[i]), 0.0)
+    return _pairwise_sum(v, 0, v.size)
+
+
+@njit(cache=True)
+def _feasibility_kernel(cl, cu, cl_iscale, cu_iscale, c):
+    """Largest violation relative to ``1 + |bound|``, at least 0."""
+    worst = 0.0
+    for i in range(c.size):
+        worst = max(worst, (cl[i] - c[i]) * cl_iscale[i], (c[i] - cu[i]) * cu_iscale[i])
+    return worst
 
 
 def load_kernels():
@@ -915,26 +1015,19 @@ class SQPSolver:
 
     def _jt(self, jd, v):
         """``J' v`` from the Jacobian values, shape (n,)."""
-        return np.bincount(self._jac_cols, weights=jd * v[self._jac_rows],
-                           minlength=self.n)
+        return _jt_kernel(jd, self._jac_rows, self._jac_cols, v, self.n)
 
     def _jp(self, jd, p):
         """``J p`` from the Jacobian values, shape (m,)."""
-        return np.bincount(self._jac_rows, weights=jd * p[self._jac_cols],
-                           minlength=self.m)
+        return _jp_kernel(jd, self._jac_rows, self._jac_cols, p, self.m)
 
     def _violation_l1(self, c):
         """``sum_i max(0, cl_i - c_i, c_i - cu_i)``."""
-        v = np.maximum(self._cl - c, c - self._cu)
-        return float(_add_reduce(np.maximum(v, 0.0, out=v)))
+        return _violation_kernel(self._cl, self._cu, c)
 
     def _feasibility(self, c):
         """Largest constraint violation relative to ``1 + |bound|``."""
-        if self.m == 0:
-            return 0.0
-        v = np.maximum((self._cl - c) * self._cl_iscale,
-                       (c - self._cu) * self._cu_iscale)
-        return max(float(v.max()), 0.0)
+        return _feasibility_kernel(self._cl, self._cu, self._cl_iscale, self._cu_iscale, c)
 
     def _complementarity(self, x, c, y):
         """``max_i min(|y_i|, slack on the side y_i points to)``, rows then bounds.

@@ -992,3 +992,25 @@ def test_bounds_only_problem_is_clipped_minimiser():
     # Bound multipliers: y_x = -(grad f) at the solution.
     np.testing.assert_allclose(res.y_x, -d * (res.x - a), atol=1e-7)
     assert res.iterations <= 3
+
+
+def test_a_start_that_cannot_beat_the_cost_bound_stops_as_dominated():
+    """With cost_bound below what a start can reach, it stops as
+    "dominated" once a solved QP's point is near feasible; above the
+    optimum, the bound changes nothing."""
+    free = SQPSolver(hs071()).solve(HS071_START)
+    loose = SQPSolver(hs071())
+    loose.cost_bound = HS071_F + 1.0
+    res = loose.solve(HS071_START)
+    assert res.status == "converged" and res.iterations == free.iterations
+    np.testing.assert_array_equal(res.x, free.x)
+
+    problem = hs071()
+    tight = SQPSolver(problem)
+    tight.cost_bound = HS071_F - 1.0        # 1 below the optimum
+    res = tight.solve(HS071_START)
+    assert res.status == "dominated" and not res.success
+    assert res.iterations < free.iterations
+    assert res.f > tight.cost_bound         # its point is no better than the bound
+    c = problem.evaluate(res.x)[2]
+    assert tight._feasibility(np.asarray(c, dtype=float)) <= sqp.DOMINATED_FEAS

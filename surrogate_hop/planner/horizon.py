@@ -29,6 +29,16 @@ SQP_ABANDON = (20, 1e-2)  # drop a start still this infeasible after this many i
 # stones seed 42).
 BUDGET_FIRST = (SQP_MAX_ITER, SQP_ABANDON, STALL_ITERATIONS)
 BUDGET_WITH_PLAN = (40, (12, 1e-2), STALL_ITERATIONS)
+# Once a replan has a usable plan, a later start stops as "dominated" where
+# its cost, less what its Newton model still promises, exceeds the best so
+# far by this fraction (sqp.py, cost_bound and DOMINATED_FEAS). The costs of
+# every N and sequence are the same function (energy per distance plus the
+# terrain cost), so any start's plan bounds the others'. On seeds 0-149 of
+# each kind (450 terrains): all arrive, 13 runs' MCOT moved (mean -0.0 %),
+# SQP iterations per replan -7.5 %; on seeds 0-9, the codes one after the
+# other on one core, three times: replan median -5 %, -9 %, -12 %, p99
+# +11 %, +4 %, +7 % (one run took another path).
+DOMINANCE_MARGIN = 0.02
 QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing refines
 # Each QP's ADMM first stops at this accuracy, and an active-set solve
 # finishes it if the result passes the QP's optimality test (sqp.py,
@@ -345,6 +355,8 @@ class HorizonPlanner:
                     solver.reset_hessian()
                 solver.max_iter, solver.abandon, solver.stall_iterations = (
                     BUDGET_WITH_PLAN if plan.candidates else BUDGET_FIRST)
+                solver.cost_bound = (min(c.f for c in plan.candidates) * (1.0 + DOMINANCE_MARGIN)
+                                     if plan.candidates else None)
                 res = solver.solve(w_start)
                 plan.solves += 1
                 plan.iterations += res.iterations

@@ -194,6 +194,13 @@ steps (ordinary or restoration) that leave the merit where it was
 (:data:`FLAT_MERIT`) in that many consecutive iterations end it as
 ``"stalled"``, at the point reached, and so do that many consecutive
 ordinary steps of at most :data:`SHORT_STEP` of their QPs' steps.
+With ``cost_bound`` set (a multi-start's best cost so far, with a
+margin), a solved ordinary QP at a point within :data:`DOMINATED_FEAS` of
+feasible whose step's model still leaves the objective above the bound,
+``f + min(g'p + p'Bp / 2, 0) > cost_bound``, ends the solve as
+``"dominated"``: near a solution the Newton model's decrease estimates
+what is left to gain, and this start would not beat the one it is
+compared with.
 Otherwise the solve stops with
 ``"max_iter"`` after ``max_iter`` SQP iterations.
 
@@ -363,6 +370,15 @@ RESTORATION_STATIONARY = 1e-6
 # +0.5 %).
 RESTORE_AGAIN = 0.01
 STALL_ITERATIONS = 2
+# Largest relative constraint violation (as in ``abandon``) at which the
+# ``cost_bound`` test applies. Simulated on the 1,870 starts of the 492
+# replans of seeds 0-9 of each kind (2026-12-14), with the bound the
+# replan's best usable cost so far plus 2 % (horizon.DOMINANCE_MARGIN):
+# 1e-2, 3e-2 and 0.1 cut 9.2 %, 10.9 % and 13.7 % of the SQP iterations,
+# and the replan lost its cheapest plan in none, 4 and 21 of the 492 (by
+# up to 3.4 % and 14 %). Without the margin 1e-2 lost it in 2 (by 0.2 %),
+# and with the model's predicted increases counted too, in 4.
+DOMINATED_FEAS = 1e-2
 # A multi-start solve whose steps lower the l1 merit by at most
 # FLAT_MERIT (relative) in STALL_ITERATIONS consecutive iterations stops
 # with status "stalled" at the point reached: it is as good as the solve
@@ -683,9 +699,9 @@ class SQPResult:
         ``status == "converged"``.
     status : str
         ``"converged"``, ``"max_iter"``, ``"line_search_failed"``,
-        ``"qp_failed"``, ``"infeasible"``, or, with ``abandon`` or
-        ``stall_iterations`` set, ``"abandoned"`` or ``"stalled"`` (see the
-        module docstring).
+        ``"qp_failed"``, ``"infeasible"``, or, with ``abandon``,
+        ``stall_iterations`` or ``cost_bound`` set, ``"abandoned"``,
+        ``"stalled"`` or ``"dominated"`` (see the module docstring).
     iterations : int
         SQP iterations (QP models built).
     qp_iterations : int
@@ -760,6 +776,12 @@ class SQPSolver:
         steps that lower the merit by at most :data:`FLAT_MERIT` or
         ordinary steps of at most :data:`SHORT_STEP` of their QPs' steps
         (a multi-start's cuts; default: never).
+    cost_bound : float, optional
+        Stop as ``"dominated"`` where the objective, less its QP model's
+        predicted decrease, is above this at a point within
+        :data:`DOMINATED_FEAS` of feasible (a multi-start's cut: the best
+        cost found so far; default: never). An attribute, set between
+        solves.
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
         iteration that solves an ordinary QP, ``problem.hessian(x, y_c)``
@@ -834,6 +856,7 @@ class SQPSolver:
         self.second_order_correction = True
         self.soc_accepted = 0   # second-order corrections that were taken
         self.stall_iterations = stall_iterations
+        self.cost_bound = None
         self.coarse_eps = _optional_number(coarse_eps, "coarse_eps", "a positive number",
                                            lambda v: math.isfinite(v) and v > 0)
         self.active_set_solves = 0   # QPs finished by the active-set solve
@@ -1546,6 +1569,12 @@ class SQPSolver:
                 # (The second-order correction re-solves the ordinary QP: not
                 # for restoration steps, nor after a QP OSQP did not finish.)
                 self._soc_data = (g, c, jd, yq) if qp_solved and not restoring else None
+                if (self.cost_bound is not None and qp_solved and not restoring
+                        and self._feasibility(c) <= DOMINATED_FEAS
+                        and f + min(float(g.dot(p)) + 0.5 * float(p.dot(self._B.dot(p))),
+                                    0.0) > self.cost_bound):
+                    status = "dominated"
+                    break
                 step = (self._line_search(x, p, f + mu * viol, slope, mu)
                         if slope < 0.0 else None)
                 if step is None:

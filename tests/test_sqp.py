@@ -536,13 +536,13 @@ def test_loop_kernels_give_numpys_bits():
         rows, cols = np.nonzero(rng.random((m, n)) < 0.4)
         jd = rng.normal(size=rows.size) * 10.0 ** rng.uniform(-6, 6, rows.size)
         v, p = rng.normal(size=m), rng.normal(size=n)
-        assert np.array_equal(sqp._jt_kernel(jd, rows, cols, v, n),
+        assert np.array_equal(sqp._jacobian_product(jd, cols, rows, v, n),
                               np.bincount(cols, weights=jd * v[rows], minlength=n))
-        assert np.array_equal(sqp._jp_kernel(jd, rows, cols, p, m),
+        assert np.array_equal(sqp._jacobian_product(jd, rows, cols, p, m),
                               np.bincount(rows, weights=jd * p[cols], minlength=m))
         J = np.zeros((m, n))
         J[rows, cols] = jd
-        np.testing.assert_allclose(sqp._jt_kernel(jd, rows, cols, v, n), J.T @ v,
+        np.testing.assert_allclose(sqp._jacobian_product(jd, cols, rows, v, n), J.T @ v,
                                    rtol=1e-12, atol=1e-12 * np.abs(J).max())
         c = rng.normal(size=m) * 10.0 ** rng.uniform(-8, 4, m)
         cl = np.where(rng.random(m) < 0.3, -np.inf, rng.normal(size=m))

@@ -574,20 +574,13 @@ def _optional_number(value, name, what, valid):
 # change.
 
 @njit(cache=True)
-def _jt_kernel(jd, jac_rows, jac_cols, v, n):
-    """``J' v`` from the Jacobian values, shape (n,)."""
-    out = np.zeros(n)
+def _jacobian_product(jd, out_index, in_index, vec, size):
+    """``out[out_index[k]] += jd[k] vec[in_index[k]]`` over the Jacobian's
+    entries, ``out`` of ``size`` zeros first: ``J p`` with (rows, cols),
+    ``J' v`` with (cols, rows)."""
+    out = np.zeros(size)
     for k in range(jd.size):
-        out[jac_cols[k]] += jd[k] * v[jac_rows[k]]
-    return out
-
-
-@njit(cache=True)
-def _jp_kernel(jd, jac_rows, jac_cols, p, m):
-    """``J p`` from the Jacobian values, shape (m,)."""
-    out = np.zeros(m)
-    for k in range(jd.size):
-        out[jac_rows[k]] += jd[k] * p[jac_cols[k]]
+        out[out_index[k]] += jd[k] * vec[in_index[k]]
     return out
 
 
@@ -1038,11 +1031,11 @@ class SQPSolver:
 
     def _jt(self, jd, v):
         """``J' v`` from the Jacobian values, shape (n,)."""
-        return _jt_kernel(jd, self._jac_rows, self._jac_cols, v, self.n)
+        return _jacobian_product(jd, self._jac_cols, self._jac_rows, v, self.n)
 
     def _jp(self, jd, p):
         """``J p`` from the Jacobian values, shape (m,)."""
-        return _jp_kernel(jd, self._jac_rows, self._jac_cols, p, self.m)
+        return _jacobian_product(jd, self._jac_rows, self._jac_cols, p, self.m)
 
     def _violation_l1(self, c):
         """``sum_i max(0, cl_i - c_i, c_i - cu_i)``."""

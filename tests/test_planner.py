@@ -456,3 +456,24 @@ def test_relaxed_plan_keeps_to_the_widened_band():
     below, above = TERMINAL_SPEED_BAND
     assert 1.1 - k * below - tol <= apexes[-1, 1] <= 1.1 + k * above + tol
     assert np.all(apexes[1:, 2] >= 1.2 - k * APEX_HEIGHT_BAND - tol)
+
+
+def test_the_warm_start_is_solved_first_whatever_its_n(monkeypatch):
+    """The shifted last plan is the usual winner, and the first usable plan
+    bounds the later starts' costs (DOMINANCE_MARGIN): so it is solved
+    before every cold start, of its own N and of the others."""
+    replans = []
+    real_plan = HorizonPlanner.plan
+
+    def plan(self, *args):
+        result = real_plan(self, *args)
+        replans.append(result.tried)
+        return result
+
+    monkeypatch.setattr(HorizonPlanner, "plan", plan)
+    res = run(Terrain.generate("stones", seed=1), planner=make_model("surrogate"))
+    assert res.success
+    warm = [tried for tried in replans if any(c.warm for c in tried)]
+    assert warm and all(tried[0].warm for tried in warm)
+    # and in some of them a cold start of a smaller N was there to go first
+    assert any(min(c.N for c in tried) < tried[0].N for tried in warm)

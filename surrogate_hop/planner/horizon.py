@@ -334,38 +334,41 @@ class HorizonPlanner:
         """Every start of every N; usable solutions go to plan.candidates."""
         v_range = (self.model.domain_low[1], self.model.domain_high[1])
         final_state = (goal[0], goal[1]) if terminal == FINAL else None
+        starts = []      # (N, sequence, start point, warm)
         for N in Ns:
             seqs = regions.sequences(z0, view, N, target["x"], self.limits, v_range)
             if not seqs:
                 continue
-            starts = {seq: (regions.cold_start(z0, view, N, target["x"], r, v_range, final_state), False)
-                      for seq, r in seqs}
+            cold = {seq: regions.cold_start(z0, view, N, target["x"], r, v_range, final_state)
+                    for seq, r in seqs}
             w_shift = self._shifted(N, terminal, target)
-            if w_shift is not None:
-                seq = regions.sequence_of(view, w_shift.reshape(N, NV)[:, XC])
-                if seq in starts:
-                    starts[seq] = (w_shift, True)
+            warm_seq = (regions.sequence_of(view, w_shift.reshape(N, NV)[:, XC])
+                        if w_shift is not None else None)
+            starts += [(N, seq, w_shift, True) if seq == warm_seq else (N, seq, w, False)
+                       for seq, w in cold.items()]
+        # the warm start first, whatever its N: its solution is the usual
+        # winner, and it bounds the cold starts' costs (DOMINANCE_MARGIN)
+        starts.sort(key=lambda s: not s[3])
+        for N, seq, w_start, warm in starts:
             nlp, solver = self.solver(N, terminal)
-            # warm start first: its solution is the usual winner
-            for seq, (w_start, warm) in sorted(starts.items(), key=lambda kv: not kv[1][1]):
-                nlp.set_problem(z0, view, target, regions.foothold_boxes(view, seq),
-                                regions.clearances(view, seq, z0[0]))
-                w_start = np.clip(w_start, nlp.xl, nlp.xu)
-                if not warm:
-                    solver.reset_hessian()
-                solver.max_iter, solver.abandon, solver.stall_iterations = (
-                    BUDGET_WITH_PLAN if plan.candidates else BUDGET_FIRST)
-                solver.cost_bound = (min(c.f for c in plan.candidates) * (1.0 + DOMINANCE_MARGIN)
-                                     if plan.candidates else None)
-                res = solver.solve(w_start)
-                plan.solves += 1
-                plan.iterations += res.iterations
-                plan.qp_iterations += res.qp_iterations
-                cand = Candidate(N, terminal, seq, res.x.copy(), float(res.f), res.status,
-                                 res.iterations, float(res.max_violation), warm)
-                plan.tried.append(cand)
-                if cand.usable:
-                    plan.candidates.append(cand)
+            nlp.set_problem(z0, view, target, regions.foothold_boxes(view, seq),
+                            regions.clearances(view, seq, z0[0]))
+            w_start = np.clip(w_start, nlp.xl, nlp.xu)
+            if not warm:
+                solver.reset_hessian()
+            solver.max_iter, solver.abandon, solver.stall_iterations = (
+                BUDGET_WITH_PLAN if plan.candidates else BUDGET_FIRST)
+            solver.cost_bound = (min(c.f for c in plan.candidates) * (1.0 + DOMINANCE_MARGIN)
+                                 if plan.candidates else None)
+            res = solver.solve(w_start)
+            plan.solves += 1
+            plan.iterations += res.iterations
+            plan.qp_iterations += res.qp_iterations
+            cand = Candidate(N, terminal, seq, res.x.copy(), float(res.f), res.status,
+                             res.iterations, float(res.max_violation), warm)
+            plan.tried.append(cand)
+            if cand.usable:
+                plan.candidates.append(cand)
 
     def unpack(self, cand, z0):
         """Controls (N,3), footholds (N,), apexes (N+1,3) of a candidate."""

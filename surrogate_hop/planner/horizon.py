@@ -3,7 +3,10 @@ safe-region start, and keep the cheapest solution.
 
 The QP structure is set up once per (N, terminal kind) and reused for the
 whole run (``HorizonNLP`` + ``SQPSolver``); the previous plan, shifted by
-one step, warm-starts the start of the sequence it belongs to.
+one step, warm-starts the start of the sequence it belongs to, and is
+solved first. Once a start has a usable plan, the later ones get a smaller
+budget, and stop as "dominated" where their Newton model says they cannot
+come within DOMINANCE_MARGIN of it.
 """
 import time
 from dataclasses import dataclass, field

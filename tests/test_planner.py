@@ -226,12 +226,14 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
     and the active-set solve are loaded by the warm-up, though its plans on
     level ground may need no restoration: otherwise a replan pays for the
     load, or for the compilation on a fresh install. So is the exact map
-    of the check and the plant."""
-    code = ("from surrogate_hop.planner import make_model, qpcheck, run, sqp, warm_up\n"
+    of the check and the plant, and so are the small kernels of every
+    replan (the cold starts, the SQP loop's measures)."""
+    code = ("from surrogate_hop.planner import make_model, qpcheck, regions, run, sqp, warm_up\n"
             "from surrogate_hop.terrain import Terrain\n"
             "from surrogate_hop.exact import stepmap\n"
             "kernels = (qpcheck.active_set_solve, qpcheck.primal_active_set_solve,"
-            " sqp._restoration_qp, stepmap.touchdown_on_blocks)\n"
+            " sqp._restoration_qp, stepmap.touchdown_on_blocks, regions._cold_start,"
+            " sqp._jacobian_product, sqp._violation_kernel, sqp._feasibility_kernel)\n"
             "model = make_model('surrogate')\n"
             "warm_up(model)\n"
             "print(*[len(k.signatures) for k in kernels])\n"
@@ -245,7 +247,7 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
                          check=True)
     # loaded by the warm-up, with the signatures that a run's restoration
     # QPs and exact steps then use (no new compilation in them)
-    assert out.stdout.split() == ["1"] * 9
+    assert out.stdout.split() == ["1"] * 17
 
 
 def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):

@@ -18,7 +18,9 @@ paper's cost remains in the objective and in the figures, and the exact
 check of each executed step applies the same margins.
 """
 import numpy as np
+from numba import njit
 
+from ..terrain import ppval
 from .nlp import NV, PB, PT, THETA, V, X, XC, XD, Y
 
 # Loose kinematic envelopes used only to prune sequences (not constraints).
@@ -121,29 +123,44 @@ def sequences(z0, view, N, x_end, limits, v_range):
 def cold_start(z0, view, N, x_end, ranges, v_range, final_state=None):
     """A rough start for one sequence: evenly spread footholds inside their
     ranges, apexes between footholds, apex heights above the tops as now."""
-    x0, xd0, y0 = z0
-    h0 = float(view.smooth_height(x0 + 0.5))  # roughly the top under the first foot
-    ideal = x0 + (np.arange(N) + 0.5) * (x_end - x0) / N
-    feet = np.clip(ideal, ranges[:, 0], ranges[:, 1])
-    for i in range(1, N):  # keep the spacing envelope after clipping
-        lo, hi = ranges[i]
-        feet[i] = min(max(feet[i], feet[i - 1] + 1.0, lo), hi)
-    apex_x = np.empty(N)
-    apex_x[:-1] = 0.5 * (feet[:-1] + feet[1:])
-    apex_x[-1] = max(x_end, feet[-1] + 0.6)
-    heights = view.smooth_height(feet)
+    breaks, coefs = view.smooth_height_pp
+    xd_last, y_last = (np.nan, np.nan) if final_state is None else final_state
+    return _cold_start(float(z0[0]), float(z0[1]), float(z0[2]), breaks, coefs, int(N),
+                       float(x_end), np.ascontiguousarray(ranges, dtype=float),
+                       float(v_range[0]), float(v_range[1]), _COS_THETA0,
+                       final_state is not None, float(xd_last), float(y_last))
+
+
+_COS_THETA0 = float(np.cos(np.array([DEFAULT_CONTROLS[0]]))[0])   # as numpy gave it
+
+
+@njit(cache=True)
+def _cold_start(x0, xd0, y0, breaks, coefs, N, x_end, ranges, v_lo, v_hi, cos_theta,
+                final, xd_last, y_last):
+    """:func:`cold_start`'s arithmetic, in the order numpy did it."""
     w = np.empty(N * NV)
-    W = w.reshape(N, NV)
-    W[:, THETA], W[:, PB], W[:, PT] = DEFAULT_CONTROLS
-    W[:, XC] = feet
-    W[:, X] = apex_x
-    W[:, XD] = xd0
-    W[:, Y] = heights + (y0 - h0)
-    if final_state is not None:
-        W[-1, XD], W[-1, Y] = final_state
-    y_before = np.concatenate([[y0], W[:-1, Y]])
-    drop = y_before - heights - np.cos(W[:, THETA])
-    W[:, V] = np.clip(np.sqrt(2 * np.maximum(drop, 0.0)), v_range[0], v_range[1])
+    feet = np.empty(N)
+    for i in range(N):
+        ideal = x0 + (i + 0.5) * (x_end - x0) / N
+        feet[i] = min(max(ideal, ranges[i, 0]), ranges[i, 1])
+        if i > 0:   # keep the spacing envelope after clipping
+            feet[i] = min(max(feet[i], feet[i - 1] + 1.0, ranges[i, 0]), ranges[i, 1])
+    h0 = ppval(breaks, coefs, x0 + 0.5, 0)   # roughly the top under the first foot
+    theta, pb, pt = DEFAULT_CONTROLS
+    y_before = y0
+    for i in range(N):
+        r = NV * i
+        height = ppval(breaks, coefs, feet[i], 0)
+        w[r + THETA], w[r + PB], w[r + PT] = theta, pb, pt
+        w[r + XC] = feet[i]
+        w[r + X] = 0.5 * (feet[i] + feet[i + 1]) if i < N - 1 else max(x_end, feet[i] + 0.6)
+        w[r + XD] = xd0
+        w[r + Y] = height + (y0 - h0)
+        if final and i == N - 1:
+            w[r + XD], w[r + Y] = xd_last, y_last
+        drop = y_before - height - cos_theta
+        w[r + V] = min(max(np.sqrt(2 * max(drop, 0.0)), v_lo), v_hi)
+        y_before = w[r + Y]
     return w
 
 

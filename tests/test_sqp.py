@@ -440,6 +440,8 @@ def test_user_errors_raise_package_error():
         SQPSolver(hs071(), osqp_settings={"bogus": 1})
     with pytest.raises(SurrogateHopError, match="coarse_eps"):
         SQPSolver(hs071(), coarse_eps=0.0)
+    with pytest.raises(SurrogateHopError, match="cost_bound"):
+        SQPSolver(hs071(), cost_bound=float("nan"))
     solver = SQPSolver(hs071())
     with pytest.raises(SurrogateHopError, match="x0"):
         solver.solve(np.zeros(3))
@@ -999,15 +1001,14 @@ def test_a_start_that_cannot_beat_the_cost_bound_stops_as_dominated():
     "dominated" once a solved QP's point is near feasible; above the
     optimum, the bound changes nothing."""
     free = SQPSolver(hs071()).solve(HS071_START)
-    loose = SQPSolver(hs071())
-    loose.cost_bound = HS071_F + 1.0
+    loose = SQPSolver(hs071(), cost_bound=HS071_F + 1.0)
     res = loose.solve(HS071_START)
     assert res.status == "converged" and res.iterations == free.iterations
     np.testing.assert_array_equal(res.x, free.x)
 
     problem = hs071()
     tight = SQPSolver(problem)
-    tight.cost_bound = HS071_F - 1.0        # 1 below the optimum
+    tight.cost_bound = HS071_F - 1.0        # 1 below the optimum, set between solves
     res = tight.solve(HS071_START)
     assert res.status == "dominated" and not res.success
     assert res.iterations < free.iterations

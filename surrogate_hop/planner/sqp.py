@@ -773,8 +773,8 @@ class SQPSolver:
         Stop as ``"dominated"`` where the objective, less its QP model's
         predicted decrease, is above this at a point within
         :data:`DOMINATED_FEAS` of feasible (a multi-start's cut: the best
-        cost found so far; default: never). An attribute, set between
-        solves.
+        cost found so far; default: never). Like ``abandon`` and
+        ``stall_iterations``, it may be reset between solves.
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
         iteration that solves an ordinary QP, ``problem.hessian(x, y_c)``
@@ -836,7 +836,7 @@ class SQPSolver:
     def __init__(self, problem, *, max_iter=50, tol_opt=1e-6, tol_feas=1e-8,
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
-                 hessian="bfgs", abandon=None, stall_iterations=None,
+                 hessian="bfgs", abandon=None, stall_iterations=None, cost_bound=None,
                  coarse_eps=None, active_set_first=False, restore_first=None,
                  fixed_rho_retry=True):
         n, m = int(problem.n), int(problem.m)
@@ -849,7 +849,8 @@ class SQPSolver:
         self.second_order_correction = True
         self.soc_accepted = 0   # second-order corrections that were taken
         self.stall_iterations = stall_iterations
-        self.cost_bound = None
+        self.cost_bound = _optional_number(cost_bound, "cost_bound", "a finite number",
+                                           math.isfinite)
         self.coarse_eps = _optional_number(coarse_eps, "coarse_eps", "a positive number",
                                            lambda v: math.isfinite(v) and v > 0)
         self.active_set_solves = 0   # QPs finished by the active-set solve

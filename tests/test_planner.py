@@ -335,8 +335,8 @@ def test_surrogate_planner_arrives_on_several_seeds(kind, monkeypatch):
     # finish most QPs after few ADMM iterations or none. These runs take
     # 85-150 per SQP iteration; before them, 350-490.
     assert admm <= 250 * sqp_iterations
-    # and no QP gets more ADMM iterations than the planner allows (with
-    # OSQP's default 4000, less the fixed-rho share, QPs here ran to 1000)
+    # and no QP gets more ADMM iterations than the planner allows (before
+    # QP_ADMM_LIMITS, QPs of these runs went on to the 1000 of adaptive rho)
     assert per_solve and max(per_solve) <= QP_ADMM_LIMITS["max_iter"]
 
 

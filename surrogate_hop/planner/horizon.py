@@ -36,7 +36,8 @@ BUDGET_WITH_PLAN = (40, (12, 1e-2), STALL_ITERATIONS)
 # its cost, less what its Newton model still promises, exceeds the best so
 # far by this fraction (sqp.py, cost_bound and DOMINATED_FEAS). The costs of
 # every N and sequence are the same function (energy per distance plus the
-# terrain cost), so any start's plan bounds the others'. On seeds 0-149 of
+# terrain cost), so any start's plan bounds the others' (bench/dominance.py
+# replays the rule at other settings). On seeds 0-149 of
 # each kind (450 terrains): all arrive, 13 runs' MCOT moved (mean -0.0 %),
 # SQP iterations per replan -7.5 %; on seeds 0-9, the codes one after the
 # other on one core, three times: replan median -5 %, -9 %, -12 %, p99

@@ -371,13 +371,13 @@ RESTORATION_STATIONARY = 1e-6
 RESTORE_AGAIN = 0.01
 STALL_ITERATIONS = 2
 # Largest relative constraint violation (as in ``abandon``) at which the
-# ``cost_bound`` test applies. Simulated on the 1,870 starts of the 492
-# replans of seeds 0-9 of each kind (2026-12-14), with the bound the
-# replan's best usable cost so far plus 2 % (horizon.DOMINANCE_MARGIN):
-# 1e-2, 3e-2 and 0.1 cut 9.2 %, 10.9 % and 13.7 % of the SQP iterations,
-# and the replan lost its cheapest plan in none, 4 and 21 of the 492 (by
-# up to 3.4 % and 14 %). Without the margin 1e-2 lost it in 2 (by 0.2 %),
-# and with the model's predicted increases counted too, in 4.
+# ``cost_bound`` test applies. Replayed on the 1,870 starts of the 492
+# replans of seeds 0-9 of each kind with the stop off (bench/dominance.py),
+# with the bound the replan's best usable cost so far plus 2 %
+# (horizon.DOMINANCE_MARGIN): 1e-3, 1e-2, 3e-2 and 0.1 cut 10.2 %, 12.9 %,
+# 15.1 % and 18.6 % of the SQP iterations, and the replan lost its
+# cheapest plan in none, none, 3 and 19 of the 492 (by up to 3.4 % and
+# 14 %). Without the margin, 1e-2 lost it in 2 (by 0.2 %).
 DOMINATED_FEAS = 1e-2
 # A multi-start solve whose steps lower the l1 merit by at most
 # FLAT_MERIT (relative) in STALL_ITERATIONS consecutive iterations stops

@@ -362,8 +362,8 @@ class HorizonPlanner:
                 solver.reset_hessian()
             solver.max_iter, solver.abandon, solver.stall_iterations = (
                 BUDGET_WITH_PLAN if plan.candidates else BUDGET_FIRST)
-            solver.cost_bound = (min(c.f for c in plan.candidates) * (1.0 + DOMINANCE_MARGIN)
-                                 if plan.candidates else None)
+            best = min((c.f for c in plan.candidates), default=None)
+            solver.cost_bound = None if best is None else best + DOMINANCE_MARGIN * abs(best)
             res = solver.solve(w_start)
             plan.solves += 1
             plan.iterations += res.iterations

@@ -1544,6 +1544,14 @@ class SQPSolver:
                     status = ("converged" if self._feasibility(c) <= self.tol_feas
                               else "infeasible")
                     break
+                gp = float(g.dot(p))
+                dominance_test = (self.cost_bound is not None and qp_solved and not restoring
+                                  and self._feasibility(c) <= DOMINATED_FEAS)
+                curv = (float(p.dot(self._B.dot(p))) if viol > 0.0 or dominance_test
+                        else 0.0)   # the model's curvature along p, where it is needed
+                if dominance_test and f + min(gp + 0.5 * curv, 0.0) > self.cost_bound:
+                    status = "dominated"
+                    break
                 mu_needed = ((1.0 + MERIT_MARGIN_REL)
                              * (float(abs(yq_c).max()) if m else 0.0)
                              + MERIT_MARGIN_ABS)
@@ -1552,23 +1560,16 @@ class SQPSolver:
                     # the model's decrease of the violation outweighs the
                     # model's increase of f along p, so steps that trade
                     # objective for feasibility are not rejected.
-                    curv = float(p.dot(self._B.dot(p)))
-                    mu_needed = max(mu_needed, (float(g.dot(p)) + 0.5 * max(curv, 0.0))
+                    mu_needed = max(mu_needed, (gp + 0.5 * max(curv, 0.0))
                                     / ((1.0 - MERIT_RHO) * viol))
                 mu = max(mu_needed, MERIT_MU_RELAX * mu
                          + (1.0 - MERIT_MU_RELAX) * mu_needed)
-                slope = float(g.dot(p)) + mu * (viol_model - viol)
+                slope = gp + mu * (viol_model - viol)
                 # A step that the linear model says cannot lower the merit is
                 # not searched: tiny accepted steps would stall the method.
                 # (The second-order correction re-solves the ordinary QP: not
                 # for restoration steps, nor after a QP OSQP did not finish.)
                 self._soc_data = (g, c, jd, yq) if qp_solved and not restoring else None
-                if (self.cost_bound is not None and qp_solved and not restoring
-                        and self._feasibility(c) <= DOMINATED_FEAS
-                        and f + min(float(g.dot(p)) + 0.5 * float(p.dot(self._B.dot(p))),
-                                    0.0) > self.cost_bound):
-                    status = "dominated"
-                    break
                 step = (self._line_search(x, p, f + mu * viol, slope, mu)
                         if slope < 0.0 else None)
                 if step is None:

@@ -343,13 +343,13 @@ class HorizonPlanner:
             seqs = regions.sequences(z0, view, N, target["x"], self.limits, v_range)
             if not seqs:
                 continue
-            cold = {seq: regions.cold_start(z0, view, N, target["x"], r, v_range, final_state)
-                    for seq, r in seqs}
             w_shift = self._shifted(N, terminal, target)
             warm_seq = (regions.sequence_of(view, w_shift.reshape(N, NV)[:, XC])
                         if w_shift is not None else None)
-            starts += [(N, seq, w_shift, True) if seq == warm_seq else (N, seq, w, False)
-                       for seq, w in cold.items()]
+            starts += [(N, seq, w_shift, True) if seq == warm_seq else
+                       (N, seq, regions.cold_start(z0, view, N, target["x"], r, v_range,
+                                                   final_state), False)
+                       for seq, r in seqs]
         # the warm start first, whatever its N: its solution is the usual
         # winner, and it bounds the cold starts' costs (DOMINANCE_MARGIN)
         starts.sort(key=lambda s: not s[3])

@@ -153,6 +153,49 @@ def test_clearance_counts_only_tops_that_can_lie_under_the_fall():
     assert regions.clearances(terr, (0, 2), 0.0)[1].tolist() == [3.0, 0.7]
 
 
+def test_first_foothold_range_gives_the_bits_of_its_numpy_form():
+    """The reach of the first foothold, on Python floats, is the numpy
+    arithmetic it replaced to the last bit (the sequences, and so every
+    start, depend on it)."""
+    rng = np.random.default_rng(3)
+    th = np.linspace(LIM.theta[0], LIM.theta[1], 7)
+    cos_th, sin_th = np.cos(th), np.sin(th)
+    v_range = (0.05, 4.0)
+    for _ in range(200):
+        z0 = np.array([rng.uniform(0, 20), rng.uniform(0.5, 2.0), rng.uniform(0.9, 2.0)])
+        height = float(rng.uniform(-0.5, 0.8))
+        drop = z0[2] - height - cos_th
+        ok = drop > 0.5 * v_range[0] ** 2
+        got = regions.first_foothold_range(z0, height, LIM, v_range)
+        if not ok.any():
+            assert got is None
+            continue
+        v = np.sqrt(2 * np.minimum(drop[ok], 0.5 * v_range[1] ** 2))
+        reach = z0[0] + z0[1] * v + sin_th[ok]
+        assert got == (float(reach.min()) - 0.05, float(reach.max()) + 0.05)
+
+
+def test_regions_of_a_view_answer_as_the_view_does():
+    """One Regions per replan serves every query; each answer is the one
+    computed from the view's own safe intervals and blocks."""
+    terr = Terrain.generate("mixed", seed=4)
+    view = terr.crop(3.0, 7.0)
+    regs = regions.Regions(view)
+    safe = view.safe_intervals()
+    seqs = regs.sequences(np.array([3.0, 1.1, 1.2]), 2, 7.0, LIM, (0.05, 4.0))
+    assert seqs
+    for seq, ranges in seqs:
+        assert np.all(ranges[:, 0] >= safe[list(seq), 0])
+        assert np.all(ranges[:, 1] <= safe[list(seq), 1])
+        assert np.array_equal(regs.foothold_boxes(seq), safe[list(seq)])
+        mid = ranges.mean(axis=1)
+        assert regs.sequence_of(mid) == seq
+        tops = view.blocks[[int(np.searchsorted(view.blocks[:, 0], m, side="right")) - 1
+                            for m in mid]]
+        assert np.array_equal(regs.clearances(seq, 3.0)[:, 0], tops[:, 0])
+    assert regs.sequence_of([safe[0, 0] - 0.1]) is None
+
+
 def test_final_plan_below_a_stair_down_is_feasible():
     """stairs seed 7, 3.9 m before the end and just above a 0.14 m stair
     down: final plans over the lower block exist (a clearance on every step

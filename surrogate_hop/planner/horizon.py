@@ -338,25 +338,26 @@ class HorizonPlanner:
         """Every start of every N; usable solutions go to plan.candidates."""
         v_range = (self.model.domain_low[1], self.model.domain_high[1])
         final_state = (goal[0], goal[1]) if terminal == FINAL else None
+        regs = regions.Regions(view)
         starts = []      # (N, sequence, start point, warm)
         for N in Ns:
-            seqs = regions.sequences(z0, view, N, target["x"], self.limits, v_range)
+            seqs = regs.sequences(z0, N, target["x"], self.limits, v_range)
             if not seqs:
                 continue
             w_shift = self._shifted(N, terminal, target)
-            warm_seq = (regions.sequence_of(view, w_shift.reshape(N, NV)[:, XC])
+            warm_seq = (regs.sequence_of(w_shift.reshape(N, NV)[:, XC])
                         if w_shift is not None else None)
             starts += [(N, seq, w_shift, True) if seq == warm_seq else
-                       (N, seq, regions.cold_start(z0, view, N, target["x"], r, v_range,
-                                                   final_state), False)
+                       (N, seq, regs.cold_start(z0, N, target["x"], r, v_range, final_state),
+                        False)
                        for seq, r in seqs]
         # the warm start first, whatever its N: its solution is the usual
         # winner, and it bounds the cold starts' costs (DOMINANCE_MARGIN)
         starts.sort(key=lambda s: not s[3])
         for N, seq, w_start, warm in starts:
             nlp, solver = self.solver(N, terminal)
-            nlp.set_problem(z0, view, target, regions.foothold_boxes(view, seq),
-                            regions.clearances(view, seq, z0[0]))
+            nlp.set_problem(z0, view, target, regs.foothold_boxes(seq),
+                            regs.clearances(seq, z0[0]))
             w_start = np.clip(w_start, nlp.xl, nlp.xu)
             if not warm:
                 solver.reset_hessian()

@@ -17,6 +17,9 @@ Inside a start the cost is therefore zero at every feasible point. The
 paper's cost remains in the objective and in the figures, and the exact
 check of each executed step applies the same margins.
 """
+import math
+from functools import lru_cache
+
 import numpy as np
 from numba import njit
 
@@ -41,24 +44,134 @@ def block_tops_of(view, intervals):
     return blocks[np.searchsorted(blocks[:, 0], mid, side="right") - 1]
 
 
-def _theta_grid(limits):
-    """cos and sin of the seven leg angles first_foothold_range tries."""
-    th = np.linspace(limits.theta[0], limits.theta[1], 7)
-    return np.cos(th), np.sin(th)
+@lru_cache(maxsize=8)
+def _theta_grid(theta_lo, theta_hi):
+    """cos and sin of the seven leg angles first_foothold_range tries, as
+    lists of the floats numpy gives."""
+    th = np.linspace(theta_lo, theta_hi, 7)
+    return np.cos(th).tolist(), np.sin(th).tolist()
 
 
-def first_foothold_range(z0, height, limits, v_range, theta_grid=None):
-    """Where the first foot can land on a top at ``height``, from apex z0
-    (``theta_grid``: :func:`_theta_grid` of ``limits``, if at hand)."""
-    x0, xd0, y0 = z0
-    cos_th, sin_th = theta_grid if theta_grid is not None else _theta_grid(limits)
-    drop = y0 - height - cos_th
-    ok = drop > 0.5 * v_range[0] ** 2
-    if not ok.any():
+def first_foothold_range(z0, height, limits, v_range):
+    """Where the first foot can land on a top at ``height``, from apex z0:
+    the reach of the seven leg angles of :func:`_theta_grid`, each from the
+    touchdown speed its drop gives (capped at the domain's), widened by
+    0.05; None if no angle leaves the foot a drop. (Python floats: the
+    numpy form of the same arithmetic cost 10 us a call in dispatch.)"""
+    x0, xd0, y0 = (float(v) for v in z0)
+    cos_th, sin_th = _theta_grid(*limits.theta)
+    drop_min, drop_max = 0.5 * v_range[0] ** 2, 0.5 * v_range[1] ** 2
+    reach = [x0 + xd0 * math.sqrt(2 * min(drop, drop_max)) + s
+             for drop, s in ((y0 - height - c, s) for c, s in zip(cos_th, sin_th))
+             if drop > drop_min]
+    if not reach:
         return None
-    v = np.sqrt(2 * np.minimum(drop[ok], 0.5 * v_range[1] ** 2))
-    reach = x0 + xd0 * v + sin_th[ok]
-    return float(reach.min()) - 0.05, float(reach.max()) + 0.05
+    return min(reach) - 0.05, max(reach) + 0.05
+
+
+class Regions:
+    """The safe regions of one preview window, read off it once.
+
+    A replan asks the same view for the sequences of every N and for the
+    boxes, clearances and cold start of every sequence; this holds what
+    they share (the safe intervals, the block top under each, the blocks'
+    right ends) as Python floats, the form that is cheapest for the
+    handful of intervals in a preview. The module's functions of the same
+    names build one for a single call.
+    """
+
+    def __init__(self, view):
+        self.view = view
+        self._safe = view.safe_intervals()
+        self.safe = self._safe.tolist()
+        self.tops = block_tops_of(view, self._safe).tolist() if self.safe else []
+        self.right_ends = view.blocks[:, 1:].tolist()   # (x_right, height) of each block
+
+    def sequences(self, z0, N, x_end, limits, v_range):
+        """See :func:`sequences`."""
+        safe = self.safe
+        if not safe:
+            return []
+        heights = [top[2] for top in self.tops]
+        reach_at = {}      # first-foothold reach by the height of the top
+        spacing_lo, spacing_hi = FOOT_SPACING
+        x_last = x_end - LAST_FOOT_TO_APEX[1]   # the last apex reaches x_end
+        found = []
+
+        def extend(seq, ranges):
+            i = len(seq)
+            if i == N:
+                if ranges[-1][1] >= x_last:
+                    found.append((tuple(seq), ranges))
+                return
+            start = seq[-1] if seq else 0
+            for k in range(start, len(safe)):
+                a, b = safe[k]
+                if i == 0:
+                    if heights[k] not in reach_at:
+                        reach_at[heights[k]] = first_foothold_range(z0, heights[k], limits,
+                                                                    v_range)
+                    reach = reach_at[heights[k]]
+                    if reach is None:
+                        continue
+                    lo, hi = max(a, reach[0]), min(b, reach[1])
+                else:
+                    plo, phi = ranges[-1]
+                    lo, hi = max(a, plo + spacing_lo), min(b, phi + spacing_hi)
+                if lo <= hi:
+                    extend(seq + [k], ranges + [(lo, hi)])
+                if ranges and a > ranges[-1][1] + spacing_hi:
+                    break
+
+        extend([], [])
+        pruned = []
+        for seq, ranges in found:
+            r = [list(pair) for pair in ranges]
+            for i in range(N - 2, -1, -1):  # backward pass: room for the next foothold
+                r[i][0] = max(r[i][0], r[i + 1][0] - spacing_hi)
+                r[i][1] = min(r[i][1], r[i + 1][1] - spacing_lo)
+            if all(lo <= hi for lo, hi in r):
+                pruned.append((seq, np.array(r)))
+        pruned.sort(key=lambda s: s[0])
+        return pruned[:MAX_SEQUENCES]
+
+    def cold_start(self, z0, N, x_end, ranges, v_range, final_state=None):
+        """See :func:`cold_start`."""
+        breaks, coefs = self.view.smooth_height_pp
+        xd_last, y_last = (np.nan, np.nan) if final_state is None else final_state
+        return _cold_start(float(z0[0]), float(z0[1]), float(z0[2]), breaks, coefs, int(N),
+                           float(x_end), np.ascontiguousarray(ranges, dtype=float),
+                           float(v_range[0]), float(v_range[1]), _COS_THETA0,
+                           final_state is not None, float(xd_last), float(y_last))
+
+    def clearances(self, seq, x0):
+        """See :func:`clearances`."""
+        out = np.empty((len(seq), 2))
+        for i, k in enumerate(seq):
+            xl, _, h = self.tops[k]
+            start = max(xl - CLEARANCE_REACH, x0 if i == 0 else self.safe[seq[i - 1]][0])
+            H = max((hb for xb, hb in self.right_ends if start < xb <= xl + 1e-12),
+                    default=-np.inf)
+            out[i] = (xl, H if H > h else -np.inf)
+        return out
+
+    def foothold_boxes(self, seq):
+        """See :func:`foothold_boxes`."""
+        return np.array([self.safe[k] for k in seq], dtype=float).reshape(-1, 2)
+
+    def sequence_of(self, footholds, tol=1e-6):
+        """See :func:`sequence_of`."""
+        if not self.safe:
+            return None
+        out = []
+        for x in footholds:
+            x = float(x)
+            gap = [max(a - x, x - b) for a, b in self.safe]
+            k = min(range(len(gap)), key=gap.__getitem__)   # the first nearest, as argmin
+            if gap[k] > tol:
+                return None
+            out.append(k)
+        return tuple(out)
 
 
 def sequences(z0, view, N, x_end, limits, v_range):
@@ -70,65 +183,13 @@ def sequences(z0, view, N, x_end, limits, v_range):
         Interval indices (nondecreasing) and the range each foothold may
         take within its interval, after forward and backward pruning.
     """
-    safe = view.safe_intervals()
-    if safe.shape[0] == 0:
-        return []
-    # Python floats: this runs at every replan, on a handful of intervals
-    heights = block_tops_of(view, safe)[:, 2].tolist()
-    safe = safe.tolist()
-    grid = _theta_grid(limits)
-    reach_at = {}      # first-foothold reach by the height of the top
-    spacing_lo, spacing_hi = FOOT_SPACING
-    x_last = x_end - LAST_FOOT_TO_APEX[1]   # the last apex reaches x_end
-    found = []
-
-    def extend(seq, ranges):
-        i = len(seq)
-        if i == N:
-            if ranges[-1][1] >= x_last:
-                found.append((tuple(seq), ranges))
-            return
-        start = seq[-1] if seq else 0
-        for k in range(start, len(safe)):
-            a, b = safe[k]
-            if i == 0:
-                if heights[k] not in reach_at:
-                    reach_at[heights[k]] = first_foothold_range(z0, heights[k], limits,
-                                                                v_range, grid)
-                reach = reach_at[heights[k]]
-                if reach is None:
-                    continue
-                lo, hi = max(a, reach[0]), min(b, reach[1])
-            else:
-                plo, phi = ranges[-1]
-                lo, hi = max(a, plo + spacing_lo), min(b, phi + spacing_hi)
-            if lo <= hi:
-                extend(seq + [k], ranges + [(lo, hi)])
-            if ranges and a > ranges[-1][1] + spacing_hi:
-                break
-
-    extend([], [])
-    pruned = []
-    for seq, ranges in found:
-        r = [list(pair) for pair in ranges]
-        for i in range(N - 2, -1, -1):  # backward pass: room for the next foothold
-            r[i][0] = max(r[i][0], r[i + 1][0] - spacing_hi)
-            r[i][1] = min(r[i][1], r[i + 1][1] - spacing_lo)
-        if all(lo <= hi for lo, hi in r):
-            pruned.append((seq, np.array(r)))
-    pruned.sort(key=lambda s: s[0])
-    return pruned[:MAX_SEQUENCES]
+    return Regions(view).sequences(z0, N, x_end, limits, v_range)
 
 
 def cold_start(z0, view, N, x_end, ranges, v_range, final_state=None):
     """A rough start for one sequence: evenly spread footholds inside their
     ranges, apexes between footholds, apex heights above the tops as now."""
-    breaks, coefs = view.smooth_height_pp
-    xd_last, y_last = (np.nan, np.nan) if final_state is None else final_state
-    return _cold_start(float(z0[0]), float(z0[1]), float(z0[2]), breaks, coefs, int(N),
-                       float(x_end), np.ascontiguousarray(ranges, dtype=float),
-                       float(v_range[0]), float(v_range[1]), _COS_THETA0,
-                       final_state is not None, float(xd_last), float(y_last))
+    return Regions(view).cold_start(z0, N, x_end, ranges, v_range, final_state)
 
 
 _COS_THETA0 = float(np.cos(np.array([DEFAULT_CONTROLS[0]]))[0])   # as numpy gave it
@@ -179,32 +240,16 @@ def clearances(view, seq, x0):
     The NLP binds every row given a finite H, so this is the one place
     where that is decided.
     """
-    safe = view.safe_intervals()[list(seq)]
-    tops = block_tops_of(view, safe).tolist()
-    right_ends = view.blocks[:, 1:].tolist()    # (x_right, height) of each block
-    out = np.empty((len(seq), 2))
-    for i, (xl, xr, h) in enumerate(tops):
-        start = max(xl - CLEARANCE_REACH, x0 if i == 0 else float(safe[i - 1, 0]))
-        H = max((hb for xb, hb in right_ends if start < xb <= xl + 1e-12), default=-np.inf)
-        out[i] = (xl, H if H > h else -np.inf)
-    return out
+    return Regions(view).clearances(seq, x0)
 
 
 def foothold_boxes(view, seq):
     """Bounds for each foothold: its safe interval (the block top less the
     edge margins), so the terrain cost is zero at every feasible point."""
-    return view.safe_intervals()[list(seq)].copy()
+    return Regions(view).foothold_boxes(seq)
 
 
 def sequence_of(view, footholds, tol=1e-6):
     """Indices of the safe intervals holding ``footholds`` (None if any is
     farther than ``tol`` from every one)."""
-    safe = view.safe_intervals()
-    out = []
-    for x in footholds:
-        gap = np.maximum(safe[:, 0] - x, x - safe[:, 1])
-        k = int(np.argmin(gap))
-        if gap[k] > tol:
-            return None
-        out.append(k)
-    return tuple(out)
+    return Regions(view).sequence_of(footholds, tol)

@@ -271,12 +271,13 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
     load, or for the compilation on a fresh install. So is the exact map
     of the check and the plant, and so are the small kernels of every
     replan (the cold starts, the SQP loop's measures)."""
-    code = ("from surrogate_hop.planner import make_model, qpcheck, regions, run, sqp, warm_up\n"
+    code = ("from surrogate_hop.planner import make_model, nlp, qpcheck, regions, run, sqp, warm_up\n"
             "from surrogate_hop.terrain import Terrain\n"
             "from surrogate_hop.exact import stepmap\n"
             "kernels = (qpcheck.active_set_solve, qpcheck.primal_active_set_solve,"
             " sqp._restoration_qp, stepmap.touchdown_on_blocks, regions._cold_start,"
-            " sqp._jacobian_product, sqp._violation_kernel, sqp._feasibility_kernel)\n"
+            " sqp._jacobian_product, sqp._violation_kernel, sqp._feasibility_kernel,"
+            " nlp._same_point)\n"
             "model = make_model('surrogate')\n"
             "warm_up(model)\n"
             "print(*[len(k.signatures) for k in kernels])\n"
@@ -290,7 +291,7 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
                          check=True)
     # loaded by the warm-up, with the signatures that a run's restoration
     # QPs and exact steps then use (no new compilation in them)
-    assert out.stdout.split() == ["1"] * 17
+    assert out.stdout.split() == ["1"] * 19
 
 
 def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):

@@ -97,6 +97,18 @@ CLEARANCE = 0.02   # the foot passes this far above a higher block before the fo
 
 
 @njit(cache=True)
+def _same_point(a, b):
+    """``np.array_equal(a, b)`` for two 1-D float arrays, without its
+    dispatch (the Hessian asks it at every SQP iteration)."""
+    if a.size != b.size:
+        return False
+    for i in range(a.size):
+        if a[i] != b[i]:
+            return False
+    return True
+
+
+@njit(cache=True)
 def _inputs_kernel(z0, W, S):
     """Step model inputs S_i = (xd_i, v_i, theta_i, Pb_i, Pt_i); xd_i is the
     speed of the apex before step i (z_0's for the first)."""
@@ -469,7 +481,7 @@ class HorizonNLP:
         numpy flags them contiguous, at N > 1 not, and each layout would be
         a numba compilation of its own (0.6 s in the middle of a run, on a
         fresh install)."""
-        if self._w_evaluated is None or not np.array_equal(w, self._w_evaluated):
+        if self._w_evaluated is None or not _same_point(w, self._w_evaluated):
             self.evaluate(w)
         HY, HG = self.model.hessians(self.S)
         W = w.reshape(self.N, NV)

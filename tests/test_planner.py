@@ -504,10 +504,11 @@ def test_relaxed_plan_keeps_to_the_widened_band():
     assert np.all(apexes[1:, 2] >= 1.2 - k * APEX_HEIGHT_BAND - tol)
 
 
-def test_the_warm_start_is_solved_first_whatever_its_n(monkeypatch):
-    """The shifted last plan is the usual winner, and the first usable plan
-    bounds the later starts' costs (DOMINANCE_MARGIN): so it is solved
-    before every cold start, of its own N and of the others."""
+def test_starts_are_solved_larger_n_first_and_the_warm_start_first_in_its_n(monkeypatch):
+    """The first usable plan bounds the later starts' costs
+    (DOMINANCE_MARGIN), so the likely winners go first: the larger N (the
+    cheaper in 403 of 422 replans with two on seeds 0-9), and within an N
+    the shifted last plan."""
     replans = []
     real_plan = HorizonPlanner.plan
 
@@ -519,7 +520,12 @@ def test_the_warm_start_is_solved_first_whatever_its_n(monkeypatch):
     monkeypatch.setattr(HorizonPlanner, "plan", plan)
     res = run(Terrain.generate("stones", seed=1), planner=make_model("surrogate"))
     assert res.success
-    warm = [tried for tried in replans if any(c.warm for c in tried)]
-    assert warm and all(tried[0].warm for tried in warm)
-    # and in some of them a cold start of a smaller N was there to go first
-    assert any(min(c.N for c in tried) < tried[0].N for tried in warm)
+    for tried in replans:
+        Ns = [c.N for c in tried]
+        assert Ns == sorted(Ns, reverse=True)
+        for N in set(Ns):
+            group = [c for c in tried if c.N == N]
+            assert not any(c.warm for c in group[1:])
+    # not vacuous: replans with two N, and warm starts behind a larger N's starts
+    assert any(len({c.N for c in tried}) > 1 for tried in replans)
+    assert any(c.warm and tried[0].N > c.N for tried in replans for c in tried)

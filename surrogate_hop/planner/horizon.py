@@ -3,10 +3,11 @@ safe-region start, and keep the cheapest solution.
 
 The QP structure is set up once per (N, terminal kind) and reused for the
 whole run (``HorizonNLP`` + ``SQPSolver``); the previous plan, shifted by
-one step, warm-starts the start of the sequence it belongs to, and is
-solved first. Once a start has a usable plan, the later ones get a smaller
-budget, and stop as "dominated" where their Newton model says they cannot
-come within DOMINANCE_MARGIN of it.
+one step, warm-starts the start of the sequence it belongs to. The starts
+of the larger N go first, the warm start first among its N's. Once a
+start has a usable plan, the later ones get a smaller budget, and stop as
+"dominated" where their Newton model says they cannot come within
+DOMINANCE_MARGIN of it.
 """
 import time
 from dataclasses import dataclass, field
@@ -351,9 +352,14 @@ class HorizonPlanner:
                        (N, seq, regs.cold_start(z0, N, target["x"], r, v_range, final_state),
                         False)
                        for seq, r in seqs]
-        # the warm start first, whatever its N: its solution is the usual
-        # winner, and it bounds the cold starts' costs (DOMINANCE_MARGIN)
-        starts.sort(key=lambda s: not s[3])
+        # The larger N first, and within an N the warm start (the shifted
+        # last plan): the first usable plan bounds the later starts' costs
+        # (DOMINANCE_MARGIN), and of the 422 replans of seeds 0-9 that
+        # solve two N, the larger N's plan is the cheaper in 403. On all
+        # 450 terrains (seeds 0-149), against the warm start first whatever
+        # its N: all arrive, SQP iterations per replan -6.5 %, 7 runs' MCOT
+        # moved by more than 0.1 % (on stones: mean +0.07 %).
+        starts.sort(key=lambda s: (-s[0], not s[3]))
         for N, seq, w_start, warm in starts:
             nlp, solver = self.solver(N, terminal)
             nlp.set_problem(z0, view, target, regs.foothold_boxes(seq),

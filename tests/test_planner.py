@@ -8,13 +8,13 @@ import numpy as np
 import osqp
 import pytest
 
-from surrogate_hop.planner import regions
+from surrogate_hop.planner import horizon, regions
 from surrogate_hop.planner.check import EXECUTABLE, FINAL_TOLERANCE, foothold_is_safe
 from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
-                                           FINAL_EARLY, QP_ADMM_LIMITS, RELAXED_BAND_SCALE,
-                                           TERMINAL_HEIGHT_BAND, TERMINAL_REACH,
-                                           TERMINAL_SPEED_BAND,
-                                           HorizonPlanner)
+                                           FEASIBLE_TOL, FINAL_EARLY, QP_ADMM_LIMITS,
+                                           RELAXED_BAND_SCALE, TERMINAL_HEIGHT_BAND,
+                                           TERMINAL_REACH, TERMINAL_SPEED_BAND,
+                                           UNPROMISING_MARGIN, HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
 from surrogate_hop.planner.nlp import (FINAL, NR, R_CLR, RECEDING, THETA, X, XC, HorizonNLP,
                                         Limits)
@@ -196,10 +196,13 @@ def test_regions_of_a_view_answer_as_the_view_does():
     assert regs.sequence_of([safe[0, 0] - 0.1]) is None
 
 
-def test_final_plan_below_a_stair_down_is_feasible():
+def test_final_plan_below_a_stair_down_is_feasible(monkeypatch):
     """stairs seed 7, 3.9 m before the end and just above a 0.14 m stair
     down: final plans over the lower block exist (a clearance on every step
-    over it, against the edge behind, left none and the run fell in)."""
+    over it, against the edge behind, left none and the run fell in), for
+    more than one N (with no start cut for its cost, which would drop the
+    dearer N here)."""
+    monkeypatch.setattr(horizon, "UNPROMISING_MARGIN", np.inf)
     terr = Terrain.generate("stairs", seed=7)
     z0 = np.array([18.0949, 1.1483, 1.2418])
     hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
@@ -504,11 +507,11 @@ def test_relaxed_plan_keeps_to_the_widened_band():
     assert np.all(apexes[1:, 2] >= 1.2 - k * APEX_HEIGHT_BAND - tol)
 
 
-def test_starts_are_solved_larger_n_first_and_the_warm_start_first_in_its_n(monkeypatch):
+def test_starts_are_ordered_and_cut_by_the_best_plan_so_far(monkeypatch):
     """The first usable plan bounds the later starts' costs
-    (DOMINANCE_MARGIN), so the likely winners go first: the larger N (the
-    cheaper in 403 of 422 replans with two on seeds 0-9), and within an N
-    the shifted last plan."""
+    (DOMINANCE_MARGIN, UNPROMISING_MARGIN), so the likely winners go first:
+    the larger N (the cheaper in 403 of 422 replans with two on seeds 0-9),
+    and within an N the shifted last plan."""
     replans = []
     real_plan = HorizonPlanner.plan
 
@@ -529,3 +532,16 @@ def test_starts_are_solved_larger_n_first_and_the_warm_start_first_in_its_n(monk
     # not vacuous: replans with two N, and warm starts behind a larger N's starts
     assert any(len({c.N for c in tried}) > 1 for tried in replans)
     assert any(c.warm and tried[0].N > c.N for tried in replans for c in tried)
+    # the starts cut as unpromising came after a usable plan, cost more than
+    # the best before them by UNPROMISING_MARGIN, and were far from feasible
+    cut = 0
+    for tried in replans:
+        best = None
+        for c in tried:
+            if c.status == "unpromising":
+                cut += 1
+                assert best is not None and c.f > best + UNPROMISING_MARGIN * abs(best)
+                assert c.max_violation > FEASIBLE_TOL
+            elif c.usable:
+                best = c.f if best is None else min(best, c.f)
+    assert cut > 0

@@ -442,6 +442,8 @@ def test_user_errors_raise_package_error():
         SQPSolver(hs071(), coarse_eps=0.0)
     with pytest.raises(SurrogateHopError, match="cost_bound"):
         SQPSolver(hs071(), cost_bound=float("nan"))
+    with pytest.raises(SurrogateHopError, match="cost_ceiling"):
+        SQPSolver(hs071(), cost_ceiling=float("inf"))
     solver = SQPSolver(hs071())
     with pytest.raises(SurrogateHopError, match="x0"):
         solver.solve(np.zeros(3))
@@ -1015,3 +1017,31 @@ def test_a_start_that_cannot_beat_the_cost_bound_stops_as_dominated():
     assert res.f > tight.cost_bound         # its point is no better than the bound
     c = problem.evaluate(res.x)[2]
     assert tight._feasibility(np.asarray(c, dtype=float)) <= sqp.DOMINATED_FEAS
+
+
+def test_a_start_far_from_feasible_and_above_the_ceiling_stops_as_unpromising():
+    """With cost_ceiling set, a start still farther than DOMINATED_FEAS
+    from feasible after CEILING_AFTER iterations, at a cost above the
+    ceiling, stops as "unpromising"; one whose cost is below it, or whose
+    point is near feasible, goes on; a ceiling above every iterate changes
+    nothing."""
+    free = SQPSolver(hs071()).solve(HS071_START)
+    assert free.status == "converged" and free.iterations > sqp.CEILING_AFTER
+    high = SQPSolver(hs071(), cost_ceiling=1e3).solve(HS071_START)
+    assert high.status == "converged" and high.iterations == free.iterations
+    np.testing.assert_array_equal(high.x, free.x)
+
+    problem = hs071()
+    solver = SQPSolver(problem, cost_ceiling=HS071_F - 1.0)
+    res = solver.solve(HS071_START)
+    assert res.status == "unpromising" and not res.success
+    assert res.iterations == sqp.CEILING_AFTER
+    assert res.f > solver.cost_ceiling
+    c = np.asarray(problem.evaluate(res.x)[2], dtype=float)
+    assert solver._feasibility(c) > sqp.DOMINATED_FEAS
+    # from (1, 1, 1, 1) the first iterate costs less than the ceiling: on
+    res = SQPSolver(hs071(), cost_ceiling=HS071_F - 1.0).solve(np.ones(4))
+    assert res.iterations > sqp.CEILING_AFTER
+    # at the optimum, feasible, its cost above the ceiling does not stop it
+    res = solver.solve(HS071_X)
+    assert res.status == "converged" and res.f > solver.cost_ceiling

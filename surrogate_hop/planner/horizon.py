@@ -7,7 +7,8 @@ one step, warm-starts the start of the sequence it belongs to. The starts
 of the larger N go first, the warm start first among its N's. Once a
 start has a usable plan, the later ones get a smaller budget, and stop as
 "dominated" where their Newton model says they cannot come within
-DOMINANCE_MARGIN of it.
+DOMINANCE_MARGIN of it, or as "unpromising" where, still far from
+feasible after a step, their cost exceeds it by UNPROMISING_MARGIN.
 """
 import time
 from dataclasses import dataclass, field
@@ -44,6 +45,15 @@ BUDGET_WITH_PLAN = (40, (12, 1e-2), STALL_ITERATIONS)
 # other on one core, three times: replan median -5 %, -9 %, -12 %, p99
 # +11 %, +4 %, +7 % (one run took another path).
 DOMINANCE_MARGIN = 0.02
+# ... and a later start still far from feasible after its first iteration
+# (sqp.py, cost_ceiling and CEILING_AFTER) stops as "unpromising" where its
+# cost exceeds the best so far by this fraction: the dominance test reads
+# the Newton model, which means little far from feasible, but the cost
+# after one step already tells the hopeless starts (replayed on 7,348
+# recorded replans: 0.45, 0.5, 0.55 and 0.6 cut 22 %, 19 %, 16 % and 12 %
+# of the SQP iterations and lost the cheapest plan of 2, 1, 0 and 0
+# replans, by at most 4.7 %; 0.3 lost 107).
+UNPROMISING_MARGIN = 0.5
 QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing refines
 # Each QP's ADMM first stops at this accuracy, and an active-set solve
 # finishes it if the result passes the QP's optimality test (sqp.py,
@@ -371,6 +381,8 @@ class HorizonPlanner:
                 BUDGET_WITH_PLAN if plan.candidates else BUDGET_FIRST)
             best = min((c.f for c in plan.candidates), default=None)
             solver.cost_bound = None if best is None else best + DOMINANCE_MARGIN * abs(best)
+            solver.cost_ceiling = (None if best is None else
+                                   best + UNPROMISING_MARGIN * abs(best))
             res = solver.solve(w_start)
             plan.solves += 1
             plan.iterations += res.iterations

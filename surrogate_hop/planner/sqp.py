@@ -200,7 +200,11 @@ feasible whose step's model still leaves the objective above the bound,
 ``f + min(g'p + p'Bp / 2, 0) > cost_bound``, ends the solve as
 ``"dominated"``: near a solution the Newton model's decrease estimates
 what is left to gain, and this start would not beat the one it is
-compared with.
+compared with. With ``cost_ceiling`` set (the best cost so far, with a
+wide margin), a start still farther than :data:`DOMINATED_FEAS` from
+feasible after :data:`CEILING_AFTER` iterations, at a point whose
+objective exceeds the ceiling, ends as ``"unpromising"``: far from both
+feasibility and the best cost, where the Newton model says nothing yet.
 Otherwise the solve stops with
 ``"max_iter"`` after ``max_iter`` SQP iterations.
 
@@ -379,6 +383,17 @@ STALL_ITERATIONS = 2
 # cheapest plan in none, none, 3 and 19 of the 492 (by up to 3.4 % and
 # 14 %). Without the margin, 1e-2 lost it in 2 (by 0.2 %).
 DOMINATED_FEAS = 1e-2
+# The ``cost_ceiling`` test applies from this iteration on, at points
+# farther than DOMINATED_FEAS from feasible (where the cost_bound test does
+# not). Replayed on the recorded starts of 7,348 replans (seeds 0-149 of
+# each kind, every start's cost and violation at every iterate), with the
+# ceiling the best usable cost so far plus half its magnitude
+# (horizon.UNPROMISING_MARGIN): from the first iteration on, 18.9 % of the
+# SQP iterations cut and one replan lost its cheapest plan (by 4.7 %);
+# from the second, 10 % and none; at the start point itself (0), 28 % and
+# 65 lost on seeds 0-49 alone: a cold start's first cost says little, its
+# cost after one step a great deal.
+CEILING_AFTER = 1
 # A multi-start solve whose steps lower the l1 merit by at most
 # FLAT_MERIT (relative) in STALL_ITERATIONS consecutive iterations stops
 # with status "stalled" at the point reached: it is as good as the solve
@@ -693,8 +708,9 @@ class SQPResult:
     status : str
         ``"converged"``, ``"max_iter"``, ``"line_search_failed"``,
         ``"qp_failed"``, ``"infeasible"``, or, with ``abandon``,
-        ``stall_iterations`` or ``cost_bound`` set, ``"abandoned"``,
-        ``"stalled"`` or ``"dominated"`` (see the module docstring).
+        ``stall_iterations``, ``cost_bound`` or ``cost_ceiling`` set,
+        ``"abandoned"``, ``"stalled"``, ``"dominated"`` or
+        ``"unpromising"`` (see the module docstring).
     iterations : int
         SQP iterations (QP models built).
     qp_iterations : int
@@ -775,6 +791,12 @@ class SQPSolver:
         :data:`DOMINATED_FEAS` of feasible (a multi-start's cut: the best
         cost found so far; default: never). Like ``abandon`` and
         ``stall_iterations``, it may be reset between solves.
+    cost_ceiling : float, optional
+        Stop as ``"unpromising"`` where, from :data:`CEILING_AFTER`
+        iterations on, the objective is above this at a point farther than
+        :data:`DOMINATED_FEAS` from feasible (a multi-start's cut: the best
+        cost found so far with a wide margin; default: never). It may be
+        reset between solves.
     hessian : {"bfgs", "exact"}, optional
         ``"bfgs"``: the damped BFGS model above. ``"exact"``: at every
         iteration that solves an ordinary QP, ``problem.hessian(x, y_c)``
@@ -837,7 +859,7 @@ class SQPSolver:
                  tol_step=1e-10, osqp_settings=None, hessian0=None,
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
                  hessian="bfgs", abandon=None, stall_iterations=None, cost_bound=None,
-                 coarse_eps=None, active_set_first=False, restore_first=None,
+                 cost_ceiling=None, coarse_eps=None, active_set_first=False, restore_first=None,
                  fixed_rho_retry=True):
         n, m = int(problem.n), int(problem.m)
         if hessian not in ("bfgs", "exact"):
@@ -851,6 +873,8 @@ class SQPSolver:
         self.stall_iterations = stall_iterations
         self.cost_bound = _optional_number(cost_bound, "cost_bound", "a finite number",
                                            math.isfinite)
+        self.cost_ceiling = _optional_number(cost_ceiling, "cost_ceiling", "a finite number",
+                                             math.isfinite)
         self.coarse_eps = _optional_number(coarse_eps, "coarse_eps", "a positive number",
                                            lambda v: math.isfinite(v) and v > 0)
         self.active_set_solves = 0   # QPs finished by the active-set solve
@@ -1473,6 +1497,10 @@ class SQPSolver:
                 # a multi-start can afford to drop a start that is still far
                 # from feasible after this many iterations
                 status = "abandoned"
+                break
+            if (self.cost_ceiling is not None and iterations >= CEILING_AFTER
+                    and f > self.cost_ceiling and self._feasibility(c) > DOMINATED_FEAS):
+                status = "unpromising"
                 break
             iterations += 1
             stage = _RESTORE if restore_next else _ORDINARY

@@ -676,7 +676,9 @@ def test_the_newton_hessian_is_built_only_for_ordinary_qps(monkeypatch):
     # Newton mode on the slow restoration problem: most iterations start
     # with the restoration QP (RESTORE_AGAIN), which needs no Hessian. One
     # is built at each point where an ordinary QP is solved, and nowhere
-    # else.
+    # else (none kept after short steps here: see the test below).
+    monkeypatch.setattr(sqp, "HESSIAN_REUSE_STEP", 0.0)
+
     class WithHessian(DenseProblem):
         points = []
 
@@ -914,6 +916,46 @@ class MaratosProblem(DenseProblem):
 
     def hessian(self, x, y_c):
         return (4.0 + 2.0 * y_c[0]) * np.eye(2)
+
+
+class HS071Exact(DenseProblem):
+    """HS071 with its Lagrangian's Hessian, counting its calls."""
+
+    def __init__(self):
+        super().__init__(4, 2, hs071_fun, xl=[1, 1, 1, 1], xu=[5, 5, 5, 5],
+                         cl=[25.0, 40.0], cu=[np.inf, 40.0])
+        self.hessians = 0
+
+    def hessian(self, x, y_c):
+        self.hessians += 1
+        s = x[0] + x[1] + x[2]
+        hf = np.array([[2 * x[3], x[3], x[3], s + x[0]],
+                       [x[3], 0.0, 0.0, x[0]],
+                       [x[3], 0.0, 0.0, x[0]],
+                       [s + x[0], x[0], x[0], 0.0]])
+        h_product = np.array([[0.0 if i == j else
+                               np.prod([x[k] for k in range(4) if k not in (i, j)])
+                               for j in range(4)] for i in range(4)])
+        return hf + y_c[0] * h_product + 2.0 * y_c[1] * np.eye(4)
+
+
+def test_a_short_full_step_keeps_the_newton_hessian(monkeypatch):
+    """After a full ordinary step of at most HESSIAN_REUSE_STEP the next iteration
+    keeps the last Newton Hessian: fewer Hessians, the same solution, and
+    (on these starts) the same number of iterations as building one at
+    every iteration."""
+    for start in (HS071_START, np.ones(4)):
+        kept = HS071Exact()
+        res = SQPSolver(kept, hessian="exact").solve(start)
+        with monkeypatch.context() as mp:
+            mp.setattr(sqp, "HESSIAN_REUSE_STEP", 0.0)
+            every = HS071Exact()
+            ref = SQPSolver(every, hessian="exact").solve(start)
+        assert res.success and ref.success
+        np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+        np.testing.assert_allclose(ref.x, HS071_X, atol=1e-6)
+        assert kept.hessians < every.hessians
+        assert res.iterations == ref.iterations
 
 
 MARATOS_START = np.array([np.cos(0.3), np.sin(0.3)])

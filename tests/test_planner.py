@@ -196,6 +196,32 @@ def test_regions_of_a_view_answer_as_the_view_does():
     assert regs.sequence_of([safe[0, 0] - 0.1]) is None
 
 
+def test_a_capped_multi_start_keeps_the_sequences_nearest_an_even_gait(monkeypatch):
+    """Where more than MAX_SEQUENCES sequences are feasible (stones every
+    0.7 m, five footholds over 8 m: 206), the ones kept lie nearest an
+    even gait: no sequence left out has its ranges nearer the evenly
+    spread footholds than one kept. They are solved in the order of their
+    interval indices."""
+    blocks = [[0.0, 1.0, 0.0]] + [[1.3 + 0.7 * k, 1.7 + 0.7 * k, 0.0] for k in range(20)]
+    regs = regions.Regions(Terrain(blocks, 16.0).crop(0.0, 8.0))
+    z0, v_range = np.array([0.0, 1.1, 1.2]), (0.05, 4.0)
+    kept = regs.sequences(z0, 5, 8.0, LIM, v_range)
+    monkeypatch.setattr(regions, "MAX_SEQUENCES", 10 ** 6)
+    every = regs.sequences(z0, 5, 8.0, LIM, v_range)
+    assert len(kept) == 12 < len(every)
+    ideal = [(i + 0.5) * 8.0 / 5 for i in range(5)]
+
+    def distance(ranges):
+        return sum(max(lo - x, x - hi, 0.0) for x, (lo, hi) in zip(ideal, ranges))
+
+    kept_seqs = [seq for seq, _ in kept]
+    assert kept_seqs == sorted(kept_seqs)
+    worst_kept = max(distance(r) for _, r in kept)
+    assert all(distance(r) >= worst_kept for seq, r in every if seq not in kept_seqs)
+    # the first 12 by index, which the cap kept before, are farther off
+    assert sum(distance(r) for _, r in every[:12]) > sum(distance(r) for _, r in kept)
+
+
 def test_final_plan_below_a_stair_down_is_feasible(monkeypatch):
     """stairs seed 7, 3.9 m before the end and just above a 0.14 m stair
     down: final plans over the lower block exist (a clearance on every step

@@ -32,7 +32,15 @@ FOOT_SPACING = (0.6, 2.8)     # distance between consecutive footholds
 # at most xd v + sin(theta) <= 1.53 m in the plans of 48 runs (1,077 usable
 # solutions, relaxed bands included); 2.0 kept sequences no plan can finish.
 LAST_FOOT_TO_APEX = (0.4, 1.6)
-MAX_SEQUENCES = 12            # starts per N at most (the nearest-first ones)
+# Starts per N at most: where more sequences are feasible, those whose
+# foothold ranges lie nearest an even gait (off_gait). Until 2026-12-14
+# the first 12 in the order of their interval indices were kept, which on
+# long previews (N = 5-7 at horizon 8, where most replans have more than
+# 12) left out most of the sequences with footholds spread over the
+# preview: on seeds 0-9, horizon 8 was within 5 % of the full-horizon
+# baseline on 19 of 30 terrains (mean MCOT 0.2511) and is on 29 (0.2429).
+# At horizon 4 no replan of the 150 benchmark terrains has more than 12.
+MAX_SEQUENCES = 12
 DEFAULT_CONTROLS = (np.radians(15.0), 1.0, 1.0)  # theta, Pb, Pt of a cold start
 CLEARANCE_REACH = 1.5        # blocks this far before a foothold's block can be under the foot
 
@@ -67,6 +75,18 @@ def first_foothold_range(z0, height, limits, v_range):
     if not reach:
         return None
     return min(reach) - 0.05, max(reach) + 0.05
+
+
+def even_footholds(x0, x_end, N):
+    """N footholds spread evenly over [x0, x_end], the middles of its N
+    equal parts (the cold start's ideal footholds)."""
+    return [x0 + (i + 0.5) * (x_end - x0) / N for i in range(N)]
+
+
+def off_gait(ideal, ranges):
+    """How far a sequence's foothold ranges lie from the ideal footholds:
+    the sum of each one's distance to its range (0 inside it)."""
+    return sum(max(lo - x, x - hi, 0.0) for x, (lo, hi) in zip(ideal, ranges))
 
 
 class Regions:
@@ -132,8 +152,14 @@ class Regions:
                 r[i][1] = min(r[i][1], r[i + 1][1] - spacing_lo)
             if all(lo <= hi for lo, hi in r):
                 pruned.append((seq, np.array(r)))
+        if len(pruned) > MAX_SEQUENCES:
+            # the ones nearest an even gait: footholds spread evenly over
+            # the preview, where the cold start puts them
+            ideal = even_footholds(float(z0[0]), x_end, N)
+            pruned.sort(key=lambda item: off_gait(ideal, item[1]))
+            del pruned[MAX_SEQUENCES:]
         pruned.sort(key=lambda s: s[0])
-        return pruned[:MAX_SEQUENCES]
+        return pruned
 
     def cold_start(self, z0, N, x_end, ranges, v_range, final_state=None):
         """See :func:`cold_start`."""

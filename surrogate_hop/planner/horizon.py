@@ -39,7 +39,8 @@ BUDGET_WITH_PLAN = (40, (12, 1e-2), STALL_ITERATIONS)
 # far by this fraction (sqp.py, cost_bound and DOMINATED_FEAS). The costs of
 # every N and sequence are the same function (energy per distance plus the
 # terrain cost), so any start's plan bounds the others' (bench/dominance.py
-# replays the rule at other settings). On seeds 0-149 of
+# replays the rule at other settings). When it came in (with the warm start
+# first whatever its N, and no "unpromising" stop), on seeds 0-149 of
 # each kind (450 terrains): all arrive, 13 runs' MCOT moved (mean -0.0 %),
 # SQP iterations per replan -7.5 %; on seeds 0-9, the codes one after the
 # other on one core, three times: replan median -5 %, -9 %, -12 %, p99
@@ -49,10 +50,13 @@ DOMINANCE_MARGIN = 0.02
 # (sqp.py, cost_ceiling and CEILING_AFTER) stops as "unpromising" where its
 # cost exceeds the best so far by this fraction: the dominance test reads
 # the Newton model, which means little far from feasible, but the cost
-# after one step already tells the hopeless starts (replayed on 7,348
-# recorded replans: 0.45, 0.5, 0.55 and 0.6 cut 22 %, 19 %, 16 % and 12 %
-# of the SQP iterations and lost the cheapest plan of 2, 1, 0 and 0
-# replans, by at most 4.7 %; 0.3 lost 107).
+# after one step already tells the hopeless starts. Replayed on the 7,342
+# replans of seeds 0-149 (bench/dominance.py, with the dominance stop as
+# set): 0.3, 0.4, 0.5, 0.6 and 0.7 cut 41 %, 37 %, 32 %, 26 % and 22 % of
+# the SQP iterations, and 120, 30, 14, 13 and 13 replans lose their
+# cheapest plan (13 with the dominance stop alone). Closed loop on the 450
+# terrains: all arrive, SQP iterations per replan -19 %, 12 runs' MCOT
+# moved by more than 0.1 % (4 cheaper and 1 dearer by more than 2 %).
 UNPROMISING_MARGIN = 0.5
 QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing refines
 # Each QP's ADMM first stops at this accuracy, and an active-set solve

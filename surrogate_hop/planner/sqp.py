@@ -375,24 +375,24 @@ RESTORATION_STATIONARY = 1e-6
 RESTORE_AGAIN = 0.01
 STALL_ITERATIONS = 2
 # Largest relative constraint violation (as in ``abandon``) at which the
-# ``cost_bound`` test applies. Replayed on the 1,870 starts of the 492
-# replans of seeds 0-9 of each kind with the stop off (bench/dominance.py),
-# with the bound the replan's best usable cost so far plus 2 %
-# (horizon.DOMINANCE_MARGIN): 1e-3, 1e-2, 3e-2 and 0.1 cut 10.2 %, 12.9 %,
-# 15.1 % and 18.6 % of the SQP iterations, and the replan lost its
-# cheapest plan in none, none, 3 and 19 of the 492 (by up to 3.4 % and
-# 14 %). Without the margin, 1e-2 lost it in 2 (by 0.2 %).
+# ``cost_bound`` test applies. Replayed by ``python bench/dominance.py
+# --seeds $(seq 0 149)`` on the 7,342 replans of seeds 0-149 of each kind,
+# recorded with the planner's stops off, with the bound the replan's best
+# usable cost so far plus 2 % (horizon.DOMINANCE_MARGIN): 1e-3, 1e-2, 3e-2
+# and 0.1 cut 10.9 %, 16.0 %, 19.2 % and 23.4 % of the SQP iterations, and
+# the replan lost its cheapest plan in 6, 13, 57 and 217 (by up to 6.4 %
+# and 13.7 %). Without the margin, 1e-2 lost it in 34.
 DOMINATED_FEAS = 1e-2
 # The ``cost_ceiling`` test applies from this iteration on, at points
 # farther than DOMINATED_FEAS from feasible (where the cost_bound test does
-# not). Replayed on the recorded starts of 7,348 replans (seeds 0-149 of
-# each kind, every start's cost and violation at every iterate), with the
-# ceiling the best usable cost so far plus half its magnitude
-# (horizon.UNPROMISING_MARGIN): from the first iteration on, 18.9 % of the
-# SQP iterations cut and one replan lost its cheapest plan (by 4.7 %);
-# from the second, 10 % and none; at the start point itself (0), 28 % and
-# 65 lost on seeds 0-49 alone: a cold start's first cost says little, its
-# cost after one step a great deal.
+# not). Replayed as above, with the dominance stop as set and the ceiling
+# the best usable cost so far plus half its magnitude
+# (horizon.UNPROMISING_MARGIN): from the first iteration on, both stops cut
+# 31.9 % of the SQP iterations (16.0 % the dominance stop alone) and 14 of
+# the 7,342 replans lose their cheapest plan (13 alone), by at most 6.4 %;
+# from the second, 24.6 % and 13; at the start point itself, 39.3 % and
+# 234: a cold start's first cost says little, its cost after one step a
+# great deal.
 CEILING_AFTER = 1
 # A multi-start solve whose steps lower the l1 merit by at most
 # FLAT_MERIT (relative) in STALL_ITERATIONS consecutive iterations stops

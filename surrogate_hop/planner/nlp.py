@@ -335,6 +335,8 @@ class HorizonNLP:
         self.cl = np.zeros(self.m)
         self.cu = np.zeros(self.m)
         self._static_bounds()
+        self._clr_rows = NR * np.arange(N) + R_CLR     # rows set per solve
+        self._apex_rows = NR * np.arange(N) + R_APEX
         # work arrays for the hot loop
         self.S = np.empty((N, 5))
         self.Ym = np.empty((N, 4))
@@ -426,16 +428,17 @@ class HorizonNLP:
             self.cl[t], self.cu[t] = target["x"], np.inf
             self.cl[t + 1] = self.cu[t + 1] = target["xd"]
             self.cl[t + 2] = self.cu[t + 2] = target["y"]
-        for i in range(self.N):
-            lo, hi = (-np.inf, np.inf) if foothold_bounds is None else foothold_bounds[i]
-            self.xl[NV * i + XC], self.xu[NV * i + XC] = lo, hi
+        if foothold_bounds is None:
+            self.xl[XC::NV], self.xu[XC::NV] = -np.inf, np.inf
+        else:
+            boxes = np.asarray(foothold_bounds, dtype=float)
+            self.xl[XC::NV], self.xu[XC::NV] = boxes[:, 0], boxes[:, 1]
         if clearance is None:
             self.clear_x[:], self.clear_h[:] = 0.0, -np.inf
         else:
             self.clear_x[:], self.clear_h[:] = clearance[:, 0], clearance[:, 1]
-        active = np.isfinite(self.clear_h)
-        rows = NR * np.arange(self.N) + R_CLR
-        self.cl[rows] = np.where(active, 0.0, -np.inf)
+        rows = self._clr_rows
+        self.cl[rows] = np.where(np.isfinite(self.clear_h), 0.0, -np.inf)
         self.cu[rows] = np.inf
         # every planned apex stays in the band around the goal speed and above
         # the floor of apex heights (the final one is pinned in a final plan)
@@ -454,7 +457,7 @@ class HorizonNLP:
             # terrain that one more step still has a foothold on it
             for i in range(self.N - 1):
                 self.xu[NV * i + X] = target["x"] - FINAL_APEX_GAP
-        rows = NR * np.arange(self.N) + R_APEX
+        rows = self._apex_rows
         self.cl[rows] = target.get("y_rel_min", -np.inf)
         self.cu[rows] = np.inf
         if self.terminal == RECEDING and "y_rel_last_min" in target:

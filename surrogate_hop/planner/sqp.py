@@ -1429,7 +1429,7 @@ class SQPSolver:
         lo = np.concatenate((cl, xl))
         hi = np.concatenate((cu, xu))
         # One comparison catches lo > hi and NaN (which compares False).
-        if not np.logical_and.reduce(lo <= hi):
+        if not (lo <= hi).all():
             raise SurrogateHopError(
                 "bounds need cl <= cu and xl <= xu, without NaN")
         self._lo, self._hi = lo, hi

@@ -228,7 +228,7 @@ def _cold_start(x0, xd0, y0, breaks, coefs, N, x_end, ranges, v_lo, v_hi, cos_th
     w = np.empty(N * NV)
     feet = np.empty(N)
     for i in range(N):
-        ideal = x0 + (i + 0.5) * (x_end - x0) / N
+        ideal = x0 + (i + 0.5) * (x_end - x0) / N   # even_footholds, in the kernel
         feet[i] = min(max(ideal, ranges[i, 0]), ranges[i, 1])
         if i > 0:   # keep the spacing envelope after clipping
             feet[i] = min(max(feet[i], feet[i - 1] + 1.0, ranges[i, 0]), ranges[i, 1])

@@ -156,12 +156,12 @@ def scipy_replans(k=SCIPY_REPLANS, progress=print):
         nlp, _ = ref_planner.solver(best.N, best.terminal)
         from .planner import regions
         _, target, _ = ref_planner.problems(z, view, terr.length, goal)
-        nlp.set_problem(z, view, target, regions.foothold_boxes(view, best.sequence),
-                        regions.clearances(view, best.sequence, z[0]))
-        seqs = dict(regions.sequences(z, view, best.N, target["x"], Limits(),
-                                      (nlp.model.domain_low[1], nlp.model.domain_high[1])))
-        w0 = np.clip(regions.cold_start(z, view, best.N, target["x"], seqs[best.sequence],
-                                        (nlp.model.domain_low[1], nlp.model.domain_high[1])),
+        regs = regions.Regions(view)
+        v_range = (nlp.model.domain_low[1], nlp.model.domain_high[1])
+        nlp.set_problem(z, view, target, regs.foothold_boxes(best.sequence),
+                        regs.clearances(best.sequence, z[0]))
+        seqs = dict(regs.sequences(z, best.N, target["x"], Limits(), v_range))
+        w0 = np.clip(regs.cold_start(z, best.N, target["x"], seqs[best.sequence], v_range),
                      nlp.xl, nlp.xu)
         eq = nlp.cl == nlp.cu
         cache = {}

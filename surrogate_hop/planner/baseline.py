@@ -98,6 +98,7 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
                   xd=goal[0], y=goal[1])
     counters = new_counters()
     e0 = model.exact_evaluations
+    regs = regions.Regions(terr)   # the whole terrain's, read once for every solve
 
     def solve(z, W_start, seq, max_iter):
         """Solve the last len(W_start) steps of a plan, on the last safe
@@ -106,8 +107,7 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
         n = W_start.shape[0]
         rest = seq[-n:]
         nlp = HorizonNLP(n, model, limits, FINAL)
-        nlp.set_problem(z, terr, target, regions.foothold_boxes(terr, rest),
-                        regions.clearances(terr, rest, z[0]))
+        nlp.set_problem(z, terr, target, regs.foothold_boxes(rest), regs.clearances(rest, z[0]))
         solver = SQPSolver(nlp, max_iter=max_iter, tol_opt=1e-5, tol_feas=1e-9,
                            hessian="exact", osqp_settings=QP_SETTINGS)
         res = solver.solve(np.clip(W_start.reshape(-1), nlp.xl, nlp.xu))
@@ -123,7 +123,7 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
     for rh in arrived:
         N = len(rh.steps)
         w0 = initial_guess(rh.steps, terr)
-        seq = regions.sequence_of(terr, w0.reshape(N, NV)[:, XC], tol=chk.FOOTHOLD_TOLERANCE)
+        seq = regs.sequence_of(w0.reshape(N, NV)[:, XC], tol=chk.FOOTHOLD_TOLERANCE)
         if seq is None:   # a repaired foothold just outside its interval
             continue
         W, res, usable = solve(z0, w0.reshape(N, NV), seq, BASELINE_MAX_ITER)

@@ -498,6 +498,26 @@ def test_final_plan_starts_before_the_preview_reaches_the_end():
     assert np.all(feet <= z0[0] + 4.0)
 
 
+def test_an_early_final_window_without_a_final_plan_plans_the_preview():
+    """On stairs seed 5, from x = 17 the preview ends FINAL_EARLY short of
+    D: the final window is open, but no final plan fits; the planner then
+    plans the preview, as MODEL.md does until the preview reaches D,
+    rather than falling back on a final plan's near miss."""
+    hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
+    goal = (1.1, 1.2, 1.2)
+    terr = Terrain.generate("stairs", seed=5)
+    z0 = np.array([17.0, 1.15, 1.775])
+    view = terr.crop(z0[0], z0[0] + 4.0)
+    assert hp.problems(z0, view, terr.length, goal)[0] == FINAL
+    plan = hp.plan(z0, view, terr.length, goal)
+    finals = [c for c in plan.tried if c.terminal == FINAL]
+    assert finals and not any(c.usable for c in finals)
+    assert plan.final_deferred and not plan.fallback and not plan.relaxed
+    assert plan.candidates and all(c.terminal == RECEDING for c in plan.candidates)
+    _, _, apexes = hp.unpack(plan.best, z0)
+    assert apexes[-1, 0] >= z0[0] + 4.0 - 1e-6
+
+
 def test_plan_keeps_apexes_in_the_band_and_ends_near_the_goal_speed():
     hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
     # from 1.25, a plan free at its end would finish at the band's top (1.3)

@@ -154,7 +154,11 @@ ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2
 # apex is at most that far past its foothold, regions.LAST_FOOT_TO_APEX) and
 # D - 0.1 (the edge margin): with the preview ending 1 m short of D, half a
 # metre of that stretch is in view. (2 m leaves none: most final plans then
-# fail, 84 of 150 runs arrived.)
+# fail, 84 of 150 runs arrived.) Where no final plan fits that early, the
+# replan solves the receding problem instead (plan()): on the 450 terrains
+# of seeds 0-149, 15 runs met such an apex; all 450 arrive before and
+# after, and those 15 runs' MCOT moved by -17 % to +4.9 % (5 cheaper and 1
+# dearer by more than 2 %; mean over all -0.08 %).
 FINAL_EARLY = 1.0
 # A receding plan whose preview ends in a ditch (or on a block it cuts
 # short) ends this far past the last safe foothold it sees (problems()).
@@ -201,6 +205,7 @@ class Plan:
     tried: list = field(default_factory=list)
     fallback: bool = False   # candidates are near misses, not feasible plans
     relaxed: bool = False    # feasible only in the widened apex band
+    final_deferred: bool = False  # no early final plan fitted: a receding one was solved
 
     @property
     def best(self):
@@ -255,7 +260,7 @@ class HorizonPlanner:
         for N in range(1, n_final + 1):
             self.solver(N, FINAL)
 
-    def problems(self, z0, view, length, goal):
+    def problems(self, z0, view, length, goal, final_early=True):
         """(terminal, target, [N ...]) for the apex z0 on a terrain of ``length``.
 
         A receding plan must reach the end of the preview, x_0 + d, or, when
@@ -269,10 +274,11 @@ class HorizonPlanner:
         the preview ends within FINAL_EARLY of D, not only once it reaches
         D: a step earlier, the hopper has one more step to shed speed and
         height, and waiting strands it too near the end, where no foothold
-        is left for a final hop.
+        is left for a final hop. ``final_early=False``: only once it
+        reaches D, as MODEL.md has it (see :meth:`plan`).
         """
         x0 = z0[0]
-        if x0 + self.horizon < length - FINAL_EARLY:
+        if x0 + self.horizon < length - (FINAL_EARLY if final_early else 0.0):
             x_end = x0 + self.horizon
             safe = view.safe_intervals()
             if safe.shape[0]:
@@ -330,6 +336,17 @@ class HorizonPlanner:
         terminal, target, Ns = self.problems(z0, view, length, goal)
         plan = Plan(candidates=[])
         self._solve_all(plan, z0, view, terminal, target, Ns, goal)
+        if not plan.candidates and terminal == FINAL and z0[0] + self.horizon < length:
+            # The early final window (FINAL_EARLY) is a policy too: where no
+            # final plan fits from here, plan the preview instead, until it
+            # reaches D. Whether the window has opened can turn on a
+            # millimetre: on stairs seed 5 the exact-map planner's apex at
+            # x = 17.001 opened it, no final plan fitted, and the near miss
+            # it fell back on cost 0.2 more energy than the surrogate
+            # planner's receding plan from x = 17.000 (MCOT +11 %).
+            terminal, target, Ns = self.problems(z0, view, length, goal, final_early=False)
+            self._solve_all(plan, z0, view, terminal, target, Ns, goal)
+            plan.final_deferred = True
         if not plan.candidates:
             # The apex band is a policy, not physics: when no plan keeps to
             # it, solve once more in a wider band before falling back on near

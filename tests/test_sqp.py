@@ -901,6 +901,27 @@ def test_short_steps_stop_a_multi_start(monkeypatch, finished):
     assert full.max_violation < cut.max_violation    # it was still moving
 
 
+def test_short_restoration_steps_stop_a_multi_start(monkeypatch):
+    """Every ordinary QP inconsistent, so every step is a restoration step,
+    each cut to 1 % of its QP's: its linear model still promises to remove
+    the violation (so the restoration's own stall rule stays quiet), but a
+    multi-start's solve stops as "stalled" after two such steps."""
+    monkeypatch.setattr(SQPSolver, "_solve_qp",
+                        lambda self, *args, **kwargs: (sqp._QP_PRIMAL_INFEASIBLE, None, None))
+    real_ls = SQPSolver._line_search
+
+    def short(self, x, p, phi0, slope, mu):
+        out = real_ls(self, x, 0.1 * 0.1 * p, phi0, 0.1 * 0.1 * slope, mu)
+        return None if out is None else (0.1 * 0.1 * out[0],) + tuple(out[1:])
+
+    monkeypatch.setattr(SQPSolver, "_line_search", short)
+    cut = SQPSolver(hs071(), max_iter=30, stall_iterations=sqp.STALL_ITERATIONS).solve(HS071_START)
+    assert cut.status == "stalled" and cut.iterations == sqp.STALL_ITERATIONS
+    full = SQPSolver(hs071(), max_iter=30).solve(HS071_START)
+    assert full.status == "max_iter"
+    assert full.max_violation < cut.max_violation    # it was still moving
+
+
 class MaratosProblem(DenseProblem):
     """Nocedal & Wright, Example 15.4: min 2 (x0^2 + x1^2 - 1) - x0 on the
     unit circle; solution (1, 0), multiplier 3/2. From a point on the

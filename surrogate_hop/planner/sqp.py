@@ -193,7 +193,7 @@ solve: ``"converged"`` if the point is feasible, ``"infeasible"`` if not
 steps (ordinary or restoration) that leave the merit where it was
 (:data:`FLAT_MERIT`) in that many consecutive iterations end it as
 ``"stalled"``, at the point reached, and so do that many consecutive
-ordinary steps of at most :data:`SHORT_STEP` of their QPs' steps.
+steps of at most :data:`SHORT_STEP` of their QPs' steps.
 With ``cost_bound`` set (a multi-start's best cost so far, with a
 margin), a solved ordinary QP at a point within :data:`DOMINATED_FEAS` of
 feasible whose step's model still leaves the objective above the bound,
@@ -411,7 +411,7 @@ CEILING_AFTER = 1
 # replan; it now stops after 9.
 FLAT_MERIT = 1e-10
 # ... and so does one whose line search takes at most SHORT_STEP of its
-# QPs' steps in STALL_ITERATIONS consecutive ordinary iterations. On stairs
+# QPs' steps in STALL_ITERATIONS consecutive iterations. On stairs
 # seed 17 a start crept on like that, each QP "solved inaccurate" after
 # 2,000 ADMM iterations and each step 0.4 % of its QP's, for 35 iterations
 # and 0.12 s of one replan (on 33 benchmark runs three starts of 1,839 met
@@ -424,7 +424,11 @@ FLAT_MERIT = 1e-10
 # the usable point they had reached). Steps of exactly 1 % count (two
 # backtracks at the 0.1 floor; on stones seed 36 a start took 30 of them in
 # a row, 0.17 s): 14 starts cut, none converged, the longest replan 173 ->
-# 96 ms, three runs' MCOT +0.7 % to +3.1 %, the mean +0.03 %.
+# 96 ms, three runs' MCOT +0.7 % to +3.1 %, the mean +0.03 %. Restoration
+# steps count too: on stones seed 0 a warm start crept on restoration steps
+# of 10 % and then 1 %, its violation 4.8e-4 -> 1.8e-4 (not usable), to the
+# 50-iteration limit; on the 450 terrains of seeds 0-149 the rule now cuts
+# two more starts, and no run's MCOT moved.
 SHORT_STEP = 0.01
 MAX_RECOVERY = 2            # regularised retries after a QP/line-search failure
 REGULARISATION_BOOST = 10.0  # growth of the identity multiple per retry
@@ -790,7 +794,7 @@ class SQPSolver:
         steps predicted to remove less than :data:`STALL_FRACTION` of the
         violation, and as ``"stalled"`` after this many consecutive
         steps that lower the merit by at most :data:`FLAT_MERIT` or
-        ordinary steps of at most :data:`SHORT_STEP` of their QPs' steps
+        steps of at most :data:`SHORT_STEP` of their QPs' steps
         (a multi-start's cuts; default: never).
     cost_bound : float, optional
         Stop as ``"dominated"`` where the objective, less its QP model's
@@ -1491,7 +1495,7 @@ class SQPSolver:
         tol_step = self.tol_step
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
         flat = 0      # consecutive steps that left the merit where it was
-        short = 0     # consecutive short ordinary steps
+        short = 0     # consecutive short steps (ordinary or restoration)
         # start the next iteration with the restoration QP (at the start
         # point: if it is far from feasible, see restore_first)
         restore_next = self.restore_first is not None and viol > self.restore_first
@@ -1638,7 +1642,7 @@ class SQPSolver:
                     <= FLAT_MERIT * (1.0 + abs(phi_before)) else 0)
             # (two backtracks at the 0.1 floor give alpha = 0.1 * 0.1, which
             # rounds above 0.01: the rule means "at most", rounding aside)
-            short = (short + 1 if not restoring and alpha <= SHORT_STEP * (1.0 + 1e-9)
+            short = (short + 1 if alpha <= SHORT_STEP * (1.0 + 1e-9)
                      else 0)
             # Only a solved QP's duals become the multipliers: those of an
             # unfinished ADMM can be far off, and through the Newton Hessian

@@ -57,10 +57,11 @@ def _cmd_run(args):
             bar.write("baseline: first the receding-horizon runs it refines, at horizons "
                       + ", ".join(f"{h:g}" for h in planner.baseline.START_HORIZONS))
         result = planner.run_baseline(terr, planner=model, leg_length=args.leg_length,
-                                      progress=progress)
+                                      progress=progress, extra_steps=args.extra_steps)
     else:
         result = planner.run(terr, planner=model, horizon=args.horizon,
-                             leg_length=args.leg_length, progress=progress)
+                             leg_length=args.leg_length, progress=progress,
+                             extra_steps=args.extra_steps)
     if bar is not None:
         bar.close()
     rec = result.to_dict()
@@ -74,8 +75,10 @@ def _cmd_run(args):
     rt = rec["realtime"]
     ms = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{1e3 * v:.2f} ms"
     print(f"terrain      {name} (length {terr.length:g}, {len(terr.blocks)} blocks)")
+    extra = (f", plans of up to {args.extra_steps} extra step{'s' * (args.extra_steps > 1)}"
+             if args.extra_steps else "")
     print(f"planner      {args.planner}, "
-          + ("full-horizon baseline" if args.baseline else f"horizon {args.horizon:g}"))
+          + ("full-horizon baseline" if args.baseline else f"horizon {args.horizon:g}") + extra)
     print(f"result       {'success' if result.success else 'FAILED: ' + rec['status']}, "
           f"{len(rec['steps'])} steps, distance {rec['distance']:.3f}")
     print(f"energy       {rec['energy']:.4f}   MCOT {rec['mcot']:.4f}")
@@ -157,6 +160,18 @@ def _degree_range(text):
     return degrees
 
 
+def _extra_steps(text):
+    from .planner.receding import MAX_EXTRA_STEPS
+    try:
+        k = int(text)
+    except ValueError:
+        k = -1
+    if not 0 <= k <= MAX_EXTRA_STEPS:
+        raise argparse.ArgumentTypeError(
+            f"expected a whole number from 0 to {MAX_EXTRA_STEPS}; got {text!r}")
+    return k
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="surrogate-hop",
@@ -184,6 +199,10 @@ def build_parser():
                    help="full-horizon optimisation of the whole terrain at once (refining "
                         "the receding-horizon runs at horizons 4, 6 and 8 and keeping the "
                         "cheapest), executed with exact checks and re-solved from each apex")
+    p.add_argument("--extra-steps", type=_extra_steps, default=0, metavar="K",
+                   help="also solve receding plans of up to K more steps than the preview's "
+                        "floor(d / D_min) (MODEL.md's range; default 0): shorter steps, a "
+                        "cheaper gait, about twice the replan time for K = 1")
     p.add_argument("--surrogate", help="surrogate file (default: the shipped one)")
     p.add_argument("--leg-length", type=float, default=1.0,
                    help="leg length in metres, for the real-time budget (default 1)")

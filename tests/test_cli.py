@@ -25,6 +25,13 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, words):
     assert words in lines[0]
 
 
+def test_a_bad_extra_step_count_is_refused_before_any_work(tmp_path):
+    r = cli("run", "--extra-steps", "5", "--quiet", cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "--extra-steps" in r.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "runs").exists()
+
+
 def test_bad_terrain_json_is_one_line(tmp_path):
     f = tmp_path / "bad.json"
     f.write_text(json.dumps({"blocks": [[0, 1, 0], [0.5, 2, 0]], "length": 2}))

@@ -8,6 +8,7 @@ import numpy as np
 import osqp
 import pytest
 
+from surrogate_hop.errors import SurrogateHopError
 from surrogate_hop.planner import horizon, regions
 from surrogate_hop.planner.check import EXECUTABLE, FINAL_TOLERANCE, foothold_is_safe
 from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
@@ -472,6 +473,42 @@ def test_receding_target_stops_short_of_an_unseen_far_side(model):
     _, target, Ns = hp.problems(np.array([0.0, 1.1, 1.2]), Terrain.flat().crop(0.0, 4.0),
                                 22.0, goal)
     assert target["x"] == 4.0 and Ns == LIM.steps_for(4.0)
+
+
+def test_extra_steps_widen_only_the_receding_step_counts(model):
+    goal = (1.1, 1.2, 1.2)
+    terr = Terrain.flat()
+    z0 = np.array([0.0, 1.1, 1.2])
+    default, extra = HorizonPlanner(model, LIM, 4.0), HorizonPlanner(model, LIM, 4.0, extra_steps=1)
+    assert default.problems(z0, terr.crop(0.0, 4.0), terr.length, goal)[2] == [2, 3]
+    assert extra.problems(z0, terr.crop(0.0, 4.0), terr.length, goal)[2] == [2, 3, 4]
+    z_end = np.array([terr.length - 2.0, 1.1, 1.2])     # a final plan: as before
+    assert extra.problems(z_end, terr.crop(z_end[0], z_end[0] + 4.0), terr.length, goal) == \
+        default.problems(z_end, terr.crop(z_end[0], z_end[0] + 4.0), terr.length, goal)
+
+
+def test_an_extra_step_lets_level_ground_take_shorter_cheaper_steps():
+    """At d = 4, MODEL.md's N <= floor(4 / 1.05) = 3 makes every plan's
+    steps average at least 4 / 3; with one more step allowed, the plans take
+    four, the executed steps are shorter, and the run costs less."""
+    model = make_model("surrogate")
+    terr = Terrain.flat()
+    plain = run(terr, planner=model)
+    extra = run(terr, planner=model, extra_steps=1)
+    assert plain.success and extra.success
+    assert plain.to_dict()["extra_steps"] == 0 and extra.to_dict()["extra_steps"] == 1
+    steady = slice(3, -4)      # away from the start and the final plans
+    assert max(s["plan_steps"] for s in plain.steps[steady]) <= 3
+    assert all(s["plan_steps"] == 4 for s in extra.steps[steady])
+    length = [s["next_apex"][0] - s["apex"][0] for s in extra.steps[steady]]
+    assert max(length) < 4.0 / 3.0
+    assert extra.mcot < 0.95 * plain.mcot
+
+
+@pytest.mark.parametrize("k", [-1, 3, 1.5, True])
+def test_extra_steps_must_be_a_small_whole_number(k):
+    with pytest.raises(SurrogateHopError, match="extra steps"):
+        run(Terrain.flat(), planner=ExactModel(), extra_steps=k)
 
 
 def test_final_plan_starts_before_the_preview_reaches_the_end():

@@ -60,7 +60,8 @@ def initial_guess(steps, view):
 
 
 def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limits=None,
-                 leg_length=1.0, beta=exact.BETA, receding_results=None, progress=None):
+                 leg_length=1.0, beta=exact.BETA, receding_results=None, progress=None,
+                 extra_steps=0):
     """Plan the whole terrain at once, then execute the plan with exact checks.
 
     Parameters
@@ -68,7 +69,7 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
     receding_results : list of RunResult, optional
         Receding-horizon runs on ``terr`` to start from (those that did not
         arrive are skipped); by default runs with the same planner at each
-        of START_HORIZONS.
+        of START_HORIZONS, with ``extra_steps`` (see ``run``).
 
     Returns
     -------
@@ -83,7 +84,8 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
     name = getattr(model, "name", planner)
     if receding_results is None:
         receding_results = [run(terr, planner=model, horizon=h, start=start, limits=limits,
-                                leg_length=leg_length, beta=beta) for h in START_HORIZONS]
+                                leg_length=leg_length, beta=beta, extra_steps=extra_steps)
+                            for h in START_HORIZONS]
     arrived = [r for r in receding_results if r.success]
     if not arrived:
         raise SurrogateHopError(
@@ -166,4 +168,5 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
         status = "final_conditions_missed"
     return RunResult(success=success, status=status, planner=name, horizon=float(terr.length),
                      baseline=True, terrain=terr, start=start, steps=steps,
-                     leg_length=float(leg_length), counters=counters)
+                     leg_length=float(leg_length), counters=counters,
+                     extra_steps=int(extra_steps))

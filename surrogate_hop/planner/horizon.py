@@ -227,10 +227,15 @@ class HorizonPlanner:
     limits : nlp.Limits
     horizon : float
         Preview distance d.
+    extra_steps : int
+        Receding plans of up to this many steps more than MODEL.md's
+        floor(d / D_min) are solved too (see :meth:`problems`); 0, the
+        default, keeps to MODEL.md.
     """
 
-    def __init__(self, model, limits, horizon):
+    def __init__(self, model, limits, horizon, extra_steps=0):
         self.model, self.limits, self.horizon = model, limits, float(horizon)
+        self.extra_steps = int(extra_steps)
         self._solvers = {}
         self.previous = None  # the candidate executed last time
 
@@ -259,7 +264,7 @@ class HorizonPlanner:
         when at most FINAL_EARLY more than the preview is left, and take up
         to half a shortest step more than that."""
         d_min = self.limits.step_length[0]
-        n_receding = max(self.limits.steps_for(self.horizon), default=1)
+        n_receding = max(self.limits.steps_for(self.horizon), default=1) + self.extra_steps
         n_final = max(1, int(np.floor((self.horizon + FINAL_EARLY + 0.5 * d_min) / d_min)))
         for N in range(1, n_receding + 1):
             self.solver(N, RECEDING)
@@ -282,6 +287,17 @@ class HorizonPlanner:
         height, and waiting strands it too near the end, where no foothold
         is left for a final hop. ``final_early=False``: only once it
         reaches D, as MODEL.md has it (see :meth:`plan`).
+
+        A receding plan has N in [ceil(d / D_max), floor(d / D_min)] steps
+        (MODEL.md), and ``extra_steps`` more. Since the plan must reach at
+        least x_0 + d, not exactly there, N = floor(d / D_min) + 1 steps are
+        feasible too, and at d = 4 they are what lets a plan take steps
+        shorter than d / 3 = 1.33: on level ground the steady gait of a
+        preview of 6 takes steps of 1.14 and costs 7 % less per metre. With
+        ``extra_steps=1``, on seeds 0-9 of each kind: mean MCOT -2.5 %,
+        horizon 4 within 5 % of the full-horizon baseline on 18 of 30
+        terrains instead of 5, at about twice the replan time
+        (BENCHMARKS.md).
         """
         x0 = z0[0]
         if x0 + self.horizon < length - (FINAL_EARLY if final_early else 0.0):
@@ -290,8 +306,10 @@ class HorizonPlanner:
             if safe.shape[0]:
                 x_end = min(x_end, max(safe[-1, 1] + TERMINAL_REACH,
                                        x0 + self.limits.step_length[0]))
-            return (RECEDING, dict(self._band(goal), x=x_end),
-                    self.limits.steps_for(x_end - x0))
+            Ns = self.limits.steps_for(x_end - x0)
+            if Ns and self.extra_steps:
+                Ns = list(range(Ns[0], Ns[-1] + 1 + self.extra_steps))
+            return RECEDING, dict(self._band(goal), x=x_end), Ns
         remaining = max(length - x0, 1e-3)
         d_min, d_max = self.limits.step_length
         lo = max(1, int(np.ceil(remaining / d_max - 1e-9)))

@@ -16,6 +16,7 @@ from .nlp import Limits
 
 GRAVITY = 9.81          # m/s^2, for the real-time budget of a hopper of given leg length
 MAX_STEPS = 80          # a run that has not arrived by then has failed
+MAX_EXTRA_STEPS = 2     # the first doubles the replan time; a second gained nothing on seeds 0-9
 START = {"x": 0.0, "xd": 1.1, "y": 1.2}   # paper's start apex (y above the first block)
 
 
@@ -32,6 +33,7 @@ class RunResult:
     steps: list
     leg_length: float
     counters: dict = field(default_factory=dict)
+    extra_steps: int = 0
 
     @property
     def distance(self):
@@ -64,7 +66,8 @@ class RunResult:
         t = self.plan_times()
         return {
             "success": bool(self.success), "status": self.status,
-            "planner": self.planner, "horizon": self.horizon, "baseline": self.baseline,
+            "planner": self.planner, "horizon": self.horizon, "extra_steps": self.extra_steps,
+            "baseline": self.baseline,
             "terrain": {"blocks": self.terrain.blocks.tolist(), "length": self.terrain.length},
             "start": dict(self.start), "steps": self.steps,
             "distance": self.distance, "energy": self.energy, "mcot": self.mcot,
@@ -145,7 +148,8 @@ def step_record(z0, res, plan_time, check, planner_N):
 
 
 def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
-        limits=None, leg_length=1.0, beta=exact.BETA, max_steps=MAX_STEPS, progress=None):
+        limits=None, leg_length=1.0, beta=exact.BETA, max_steps=MAX_STEPS, progress=None,
+        extra_steps=0):
     """Traverse ``terr`` with the receding-horizon planner.
 
     Parameters
@@ -165,6 +169,10 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         Leg length in metres, for the real-time budget only.
     progress : callable, optional
         Called with (x, length) after every step.
+    extra_steps : int
+        Receding plans of up to this many more steps than MODEL.md's
+        floor(d / D_min) are solved too (``HorizonPlanner.problems``):
+        cheaper gaits at about twice the replan time per extra step.
 
     Returns
     -------
@@ -174,6 +182,10 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         raise SurrogateHopError(f"horizon must be a positive distance, got {horizon!r}")
     if not (np.isfinite(leg_length) and leg_length > 0):
         raise SurrogateHopError(f"leg length must be positive (metres), got {leg_length!r}")
+    if isinstance(extra_steps, bool) or not isinstance(extra_steps, (int, np.integer)) \
+            or not 0 <= extra_steps <= MAX_EXTRA_STEPS:
+        raise SurrogateHopError(f"extra steps must be a whole number from 0 to "
+                                f"{MAX_EXTRA_STEPS}, got {extra_steps!r}")
     limits = limits or Limits()
     if horizon < limits.step_length[0]:
         raise SurrogateHopError(f"horizon {horizon} is shorter than the shortest step "
@@ -184,7 +196,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     ground = float(terr.blocks[0, 2])
     goal = (start["xd"], start["y"] + ground, start["y"])  # speed, height, height above ground
     z = np.array([start["x"], start["xd"], start["y"] + ground])
-    hp = HorizonPlanner(model, limits, horizon)
+    hp = HorizonPlanner(model, limits, horizon, extra_steps=int(extra_steps))
     hp.prepare()    # every N's QP set up before the first apex
     steps, status = [], "max_steps"
     counters = new_counters()
@@ -232,4 +244,5 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         status = "final_conditions_missed"
     return RunResult(success=success, status=status, planner=planner, horizon=float(horizon),
                      baseline=False, terrain=terr, start=start, steps=steps,
-                     leg_length=float(leg_length), counters=counters)
+                     leg_length=float(leg_length), counters=counters,
+                     extra_steps=int(extra_steps))

@@ -1,7 +1,7 @@
 """The paper's comparison: MCOT for previews of 4, 6 and 8 against the
 full-horizon baseline, and level ground against stones and stairs.
 
-    python bench/horizons.py [--planner surrogate] [--seeds 0 1 2 3 4]
+    python bench/horizons.py [--planner surrogate] [--seeds 0 1 2 3 4] [--extra-steps 1]
 
 One row per terrain; then, per kind, the receding runs' MCOT against the
 baseline's on the same terrain, and the kind's mean MCOT against level
@@ -25,13 +25,17 @@ def main():
     ap.add_argument("--planner", default="surrogate", choices=("surrogate", "exact"))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--horizons", type=float, nargs="+", default=[4.0, 6.0, 8.0])
+    ap.add_argument("--extra-steps", type=int, default=0,
+                    help="receding plans of up to this many more steps (planner.run)")
     args = ap.parse_args()
-    print(f"planner {args.planner}, terrain seeds {' '.join(map(str, args.seeds))}")
+    print(f"planner {args.planner}, terrain seeds {' '.join(map(str, args.seeds))}"
+          + (f", extra steps {args.extra_steps}" if args.extra_steps else ""))
     print()
     print("| terrain | " + " | ".join(f"horizon {h:g}" for h in args.horizons)
           + " | baseline | receding against baseline |")
     print("| --- |" + " --- |" * (len(args.horizons) + 2))
-    flat = run(Terrain.flat(), planner=args.planner, horizon=args.horizons[0])
+    flat = run(Terrain.flat(), planner=args.planner, horizon=args.horizons[0],
+               extra_steps=args.extra_steps)
     ratios = {k: [] for k in KINDS}     # receding / baseline - 1, every horizon
     by_horizon = {h: [] for h in args.horizons}   # the same, per horizon
     mcots = {k: [] for k in KINDS}      # first horizon's MCOT, runs that arrived
@@ -39,7 +43,8 @@ def main():
     for kind in KINDS:
         for seed in args.seeds:
             terr = Terrain.generate(kind, seed=seed)
-            runs = {h: run(terr, planner=args.planner, horizon=h) for h in args.horizons}
+            runs = {h: run(terr, planner=args.planner, horizon=h, extra_steps=args.extra_steps)
+                    for h in args.horizons}
             cells = [f"{r.mcot:.4f}" if r.success else r.status for r in runs.values()]
             failed[kind] += sum(not r.success for r in runs.values())
             if runs[args.horizons[0]].success:

@@ -28,6 +28,8 @@ def main():
     ap.add_argument("--kinds", nargs="+", default=["stones", "stairs", "mixed"])
     ap.add_argument("--planners", nargs="+", default=["surrogate", "exact"])
     ap.add_argument("--horizon", type=float, default=4.0)
+    ap.add_argument("--extra-steps", type=int, default=0,
+                    help="receding plans of up to this many more steps (planner.run)")
     ap.add_argument("--json", help="write every run's numbers here")
     args = ap.parse_args()
     records = []
@@ -47,7 +49,8 @@ def main():
             terr = Terrain.generate(kind, seed=seed)
             for name in args.planners:
                 t = time.perf_counter()
-                res = run(terr, planner=models[name], horizon=args.horizon)
+                res = run(terr, planner=models[name], horizon=args.horizon,
+                          extra_steps=args.extra_steps)
                 wall = time.perf_counter() - t
                 times = res.plan_times()
                 s = summary[name]

@@ -870,12 +870,14 @@ def test_osqp_gets_the_matrices_it_missed(monkeypatch):
     np.testing.assert_allclose(p_osqp, p_ref, atol=1e-5)
 
 
-@pytest.mark.parametrize("finished", [False, True])
-def test_short_steps_stop_a_multi_start(monkeypatch, finished):
-    """Every step cut to 1 % of its QP's, along QPs that OSQP reports
-    "solved inaccurate" or solved: a multi-start's solve stops as "stalled"
-    after two such iterations, though the merit still falls; a standalone
-    solve goes on."""
+@pytest.mark.parametrize("qps", ["unfinished", "solved", "inconsistent"])
+def test_short_steps_stop_a_multi_start(monkeypatch, qps):
+    """Every step cut to 1 % of its QP's: along QPs that OSQP reports
+    "solved inaccurate", along solved ones, or, where every ordinary QP is
+    inconsistent, along restoration steps (whose linear model still
+    promises to remove the violation, so the restoration's own stall rule
+    stays quiet). A multi-start's solve stops as "stalled" after two such
+    iterations, though the merit still falls; a standalone solve goes on."""
     real_qp = SQPSolver._solve_qp_data
     inaccurate = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
@@ -891,29 +893,11 @@ def test_short_steps_stop_a_multi_start(monkeypatch, finished):
         out = real_ls(self, x, 0.1 * 0.1 * p, phi0, 0.1 * 0.1 * slope, mu)
         return None if out is None else (0.1 * 0.1 * out[0],) + tuple(out[1:])
 
-    if not finished:
+    if qps == "unfinished":
         monkeypatch.setattr(SQPSolver, "_solve_qp_data", unfinished)
-    monkeypatch.setattr(SQPSolver, "_line_search", short)
-    cut = SQPSolver(hs071(), max_iter=30, stall_iterations=sqp.STALL_ITERATIONS).solve(HS071_START)
-    assert cut.status == "stalled" and cut.iterations == sqp.STALL_ITERATIONS
-    full = SQPSolver(hs071(), max_iter=30).solve(HS071_START)
-    assert full.status == "max_iter"
-    assert full.max_violation < cut.max_violation    # it was still moving
-
-
-def test_short_restoration_steps_stop_a_multi_start(monkeypatch):
-    """Every ordinary QP inconsistent, so every step is a restoration step,
-    each cut to 1 % of its QP's: its linear model still promises to remove
-    the violation (so the restoration's own stall rule stays quiet), but a
-    multi-start's solve stops as "stalled" after two such steps."""
-    monkeypatch.setattr(SQPSolver, "_solve_qp",
-                        lambda self, *args, **kwargs: (sqp._QP_PRIMAL_INFEASIBLE, None, None))
-    real_ls = SQPSolver._line_search
-
-    def short(self, x, p, phi0, slope, mu):
-        out = real_ls(self, x, 0.1 * 0.1 * p, phi0, 0.1 * 0.1 * slope, mu)
-        return None if out is None else (0.1 * 0.1 * out[0],) + tuple(out[1:])
-
+    elif qps == "inconsistent":
+        monkeypatch.setattr(SQPSolver, "_solve_qp",
+                            lambda self, *a, **k: (sqp._QP_PRIMAL_INFEASIBLE, None, None))
     monkeypatch.setattr(SQPSolver, "_line_search", short)
     cut = SQPSolver(hs071(), max_iter=30, stall_iterations=sqp.STALL_ITERATIONS).solve(HS071_START)
     assert cut.status == "stalled" and cut.iterations == sqp.STALL_ITERATIONS

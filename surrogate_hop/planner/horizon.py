@@ -108,10 +108,11 @@ QP_FIXED_RHO_RETRY = False
 QP_ADMM_LIMITS = {"max_iter": 300, "adaptive_rho_interval": 10}
 # Feasibility a converged start must reach, relative to 1 + |bound|. Only
 # the first step is executed, after the exact check (tolerance 1e-2 on the
-# next apex), and a usable plan may miss by FEASIBLE_TOL: 1e-7 is still
-# far below the surrogate's error (held-out p99 1e-4 to 2e-4). On the 450 terrains of seeds 0-149, against
-# 1e-9: all arrive, SQP iterations per replan -5.3 %, 9 runs' MCOT moved by
-# more than 0.1 % (two cheaper by more than 2 %, none dearer), mean -0.04 %.
+# next apex), and a usable plan may miss by FEASIBLE_TOL: 1e-7 is still far
+# below the surrogate's error (held-out p99 1e-4 to 2e-4). On the 450
+# terrains of seeds 0-149, against 1e-9: all arrive, SQP iterations per
+# replan -5.3 %, 9 runs' MCOT moved by more than 0.1 % (two cheaper by more
+# than 2 %, none dearer), mean -0.04 %.
 SQP_TOL_FEAS = 1e-7
 # A receding plan is free at its far end, and energy per distance falls as the
 # hopper goes faster and lower, so unconstrained previews drift step after step

@@ -172,7 +172,8 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     extra_steps : int
         Receding plans of up to this many more steps than MODEL.md's
         floor(d / D_min) are solved too (``HorizonPlanner.problems``):
-        cheaper gaits at about twice the replan time per extra step.
+        at a preview of 4, K = 1 gives cheaper gaits (mean MCOT -2.2 % on
+        450 terrains) at about twice the replan time; 0 keeps to MODEL.md.
 
     Returns
     -------

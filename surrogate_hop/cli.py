@@ -161,15 +161,16 @@ def _degree_range(text):
 
 
 def _extra_steps(text):
-    from .planner.receding import MAX_EXTRA_STEPS
+    """``run``'s check, before any work (the kernels' warm-up can take 30 s)."""
+    from .planner.receding import check_extra_steps
     try:
         k = int(text)
     except ValueError:
-        k = -1
-    if not 0 <= k <= MAX_EXTRA_STEPS:
-        raise argparse.ArgumentTypeError(
-            f"expected a whole number from 0 to {MAX_EXTRA_STEPS}; got {text!r}")
-    return k
+        k = text        # not a whole number: the check says so
+    try:
+        return check_extra_steps(k)
+    except SurrogateHopError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser():

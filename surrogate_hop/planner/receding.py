@@ -147,6 +147,16 @@ def step_record(z0, res, plan_time, check, planner_N):
     }
 
 
+def check_extra_steps(k):
+    """``k`` as an int if it is a whole number from 0 to MAX_EXTRA_STEPS;
+    SurrogateHopError otherwise (``run``'s and the command line's check)."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) \
+            or not 0 <= k <= MAX_EXTRA_STEPS:
+        raise SurrogateHopError(f"extra steps must be a whole number from 0 to "
+                                f"{MAX_EXTRA_STEPS}, got {k!r}")
+    return int(k)
+
+
 def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         limits=None, leg_length=1.0, beta=exact.BETA, max_steps=MAX_STEPS, progress=None,
         extra_steps=0):
@@ -183,10 +193,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         raise SurrogateHopError(f"horizon must be a positive distance, got {horizon!r}")
     if not (np.isfinite(leg_length) and leg_length > 0):
         raise SurrogateHopError(f"leg length must be positive (metres), got {leg_length!r}")
-    if isinstance(extra_steps, bool) or not isinstance(extra_steps, (int, np.integer)) \
-            or not 0 <= extra_steps <= MAX_EXTRA_STEPS:
-        raise SurrogateHopError(f"extra steps must be a whole number from 0 to "
-                                f"{MAX_EXTRA_STEPS}, got {extra_steps!r}")
+    extra_steps = check_extra_steps(extra_steps)
     limits = limits or Limits()
     if horizon < limits.step_length[0]:
         raise SurrogateHopError(f"horizon {horizon} is shorter than the shortest step "
@@ -197,7 +204,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     ground = float(terr.blocks[0, 2])
     goal = (start["xd"], start["y"] + ground, start["y"])  # speed, height, height above ground
     z = np.array([start["x"], start["xd"], start["y"] + ground])
-    hp = HorizonPlanner(model, limits, horizon, extra_steps=int(extra_steps))
+    hp = HorizonPlanner(model, limits, horizon, extra_steps=extra_steps)
     hp.prepare()    # every N's QP set up before the first apex
     steps, status = [], "max_steps"
     counters = new_counters()
@@ -246,4 +253,4 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     return RunResult(success=success, status=status, planner=planner, horizon=float(horizon),
                      baseline=False, terrain=terr, start=start, steps=steps,
                      leg_length=float(leg_length), counters=counters,
-                     extra_steps=int(extra_steps))
+                     extra_steps=extra_steps)

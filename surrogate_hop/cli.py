@@ -24,8 +24,11 @@ def _cmd_run(args):
     import os
 
     from . import planner, plots
+    from .planner.receding import check_options
     from .terrain import Terrain
 
+    # before any work: loading the kernels can take 30 s
+    check_options(args.horizon, args.leg_length, args.extra_steps)
     if args.terrain_file:
         terr = Terrain.from_json(args.terrain_file)
         name = os.path.splitext(os.path.basename(args.terrain_file))[0]
@@ -52,18 +55,20 @@ def _cmd_run(args):
             bar.n = round(min(x, length), 2)
             bar.refresh()
 
-    if args.baseline:
-        if bar is not None:
-            bar.write("baseline: first the receding-horizon runs it refines, at horizons "
-                      + ", ".join(f"{h:g}" for h in planner.baseline.START_HORIZONS))
-        result = planner.run_baseline(terr, planner=model, leg_length=args.leg_length,
-                                      progress=progress, extra_steps=args.extra_steps)
-    else:
-        result = planner.run(terr, planner=model, horizon=args.horizon,
-                             leg_length=args.leg_length, progress=progress,
-                             extra_steps=args.extra_steps)
-    if bar is not None:
-        bar.close()
+    try:
+        if args.baseline:
+            if bar is not None:
+                bar.write("baseline: first the receding-horizon runs it refines, at horizons "
+                          + ", ".join(f"{h:g}" for h in planner.baseline.START_HORIZONS))
+            result = planner.run_baseline(terr, planner=model, leg_length=args.leg_length,
+                                          progress=progress, extra_steps=args.extra_steps)
+        else:
+            result = planner.run(terr, planner=model, horizon=args.horizon,
+                                 leg_length=args.leg_length, progress=progress,
+                                 extra_steps=args.extra_steps)
+    finally:
+        if bar is not None:     # an error's line then starts a line of its own
+            bar.close()
     rec = result.to_dict()
     with open(os.path.join(out, "run.json"), "w") as fh:
         json.dump(rec, fh, indent=1)

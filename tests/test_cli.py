@@ -25,10 +25,20 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, words):
     assert words in lines[0]
 
 
-def test_a_bad_extra_step_count_is_refused_before_any_work(tmp_path):
-    r = cli("run", "--extra-steps", "5", "--quiet", cwd=tmp_path)
+@pytest.mark.parametrize("args, words", [
+    (("--extra-steps", "5"), "--extra-steps"),
+    (("--horizon", "-1"), "horizon must be a positive distance"),
+    (("--horizon", "0.5"), "shorter than the shortest step"),
+    (("--leg-length", "0"), "leg length"),
+])
+def test_a_bad_run_option_is_refused_before_any_work(tmp_path, args, words):
+    # without --quiet: a refusal before any work prints neither the "loading
+    # the planner's kernels" line nor a progress bar, and ends on the error
+    # (argparse's type checks print their usage lines first)
+    r = cli("run", *args, cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert "--extra-steps" in r.stderr.strip().splitlines()[-1]
+    assert words in r.stderr.strip().splitlines()[-1], r.stderr
+    assert "loading" not in r.stderr and "hopping" not in r.stderr
     assert not (tmp_path / "runs").exists()
 
 

@@ -157,6 +157,22 @@ def check_extra_steps(k):
     return int(k)
 
 
+def check_options(horizon=4.0, leg_length=1.0, extra_steps=0, limits=None):
+    """``run``'s scalar options checked, as ``(horizon, leg_length,
+    extra_steps)`` (floats and an int); SurrogateHopError naming the first
+    bad one. The command line calls it before any work: loading the
+    planner's kernels can take 30 s."""
+    limits = limits or Limits()
+    if not (np.isfinite(horizon) and horizon > 0):
+        raise SurrogateHopError(f"horizon must be a positive distance, got {horizon!r}")
+    if horizon < limits.step_length[0]:
+        raise SurrogateHopError(f"horizon {horizon} is shorter than the shortest step "
+                                f"{limits.step_length[0]}: nothing to plan")
+    if not (np.isfinite(leg_length) and leg_length > 0):
+        raise SurrogateHopError(f"leg length must be positive (metres), got {leg_length!r}")
+    return float(horizon), float(leg_length), check_extra_steps(extra_steps)
+
+
 def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         limits=None, leg_length=1.0, beta=exact.BETA, max_steps=MAX_STEPS, progress=None,
         extra_steps=0):
@@ -189,15 +205,8 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     -------
     RunResult
     """
-    if not (np.isfinite(horizon) and horizon > 0):
-        raise SurrogateHopError(f"horizon must be a positive distance, got {horizon!r}")
-    if not (np.isfinite(leg_length) and leg_length > 0):
-        raise SurrogateHopError(f"leg length must be positive (metres), got {leg_length!r}")
-    extra_steps = check_extra_steps(extra_steps)
     limits = limits or Limits()
-    if horizon < limits.step_length[0]:
-        raise SurrogateHopError(f"horizon {horizon} is shorter than the shortest step "
-                                f"{limits.step_length[0]}: nothing to plan")
+    horizon, leg_length, extra_steps = check_options(horizon, leg_length, extra_steps, limits)
     model = planner if hasattr(planner, "evaluate_into") else make_model(planner, surrogate, beta)
     planner = getattr(model, "name", planner)
     start = dict(START if start is None else start)

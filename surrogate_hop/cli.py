@@ -131,14 +131,15 @@ def _cmd_compare(args):
 
     from . import compare
 
-    os.makedirs(args.out, exist_ok=True)
     log = (lambda msg: None) if args.quiet else (lambda msg: print(f"... {msg}", file=sys.stderr))
-    terrains = [tuple(t.split(":")) for t in args.terrains]
     try:
-        terrains = [(kind, int(seed)) for kind, seed in terrains]
+        terrains = [(kind, int(seed)) for kind, seed in (t.split(":") for t in args.terrains)]
     except ValueError:
         raise SurrogateHopError("terrains are kind:seed, e.g. stones:0 stairs:1") from None
-    result = compare.compare(terrains, args.scipy_replans, progress=log)
+    # before any work: the step-map table alone takes seconds
+    terrains, replans = compare.check_arguments(terrains, args.scipy_replans)
+    os.makedirs(args.out, exist_ok=True)
+    result = compare.compare(terrains, replans, progress=log)
     text = compare.format_tables(result)
     print(text)
     paths = [os.path.join(args.out, name) for name in ("compare.json", "compare.md")]

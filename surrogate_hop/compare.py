@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from . import dataset, exact, surrogate
+from .errors import SurrogateHopError
 from .exact import reference
 from .planner import make_model, run, warm_up
 from .planner.horizon import HorizonPlanner
@@ -204,8 +205,31 @@ def surrogate_model():
     return SurrogateModel(surrogate.load())
 
 
+def check_arguments(terrains, scipy_replan_count):
+    """The terrains as (kind, seed) pairs, each generated once to check it,
+    and the plain-scipy replan count, a whole number >= 0;
+    SurrogateHopError otherwise (``compare``'s check, which the command
+    line calls before any work)."""
+    pairs = []
+    for pair in terrains:
+        try:
+            kind, seed = pair
+            seed = int(seed)
+        except (TypeError, ValueError):
+            raise SurrogateHopError(
+                f"terrains are (kind, seed) pairs, e.g. ('stones', 0); got {pair!r}") from None
+        Terrain.generate(kind, seed=seed)   # an unknown kind or bad seed says so here
+        pairs.append((kind, seed))
+    if isinstance(scipy_replan_count, bool) or not isinstance(scipy_replan_count, (int, np.integer)) \
+            or scipy_replan_count < 0:
+        raise SurrogateHopError(f"the plain-scipy replan count must be a whole number >= 0, "
+                                f"got {scipy_replan_count!r}")
+    return pairs, int(scipy_replan_count)
+
+
 def compare(terrains=DEFAULT_TERRAINS, scipy_replan_count=SCIPY_REPLANS, progress=print):
     """All three tables as one dict (see the module docstring)."""
+    terrains, scipy_replan_count = check_arguments(terrains, scipy_replan_count)
     return {"step_map": step_map_table(progress=progress),
             "runs": runs_table(terrains, progress=progress),
             "scipy_replans": scipy_replans(scipy_replan_count, progress=progress) if scipy_replan_count else []}

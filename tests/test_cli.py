@@ -42,6 +42,21 @@ def test_a_bad_run_option_is_refused_before_any_work(tmp_path, args, words):
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.parametrize("args, words", [
+    (("--scipy-replans", "-1"), "replan count"),
+    (("--terrains", "foo:1"), "unknown terrain kind 'foo'"),
+    (("--terrains", "stones"), "kind:seed"),
+])
+def test_a_bad_compare_option_is_refused_before_any_work(tmp_path, args, words):
+    # a negative replan count used to run no replans, silently; a bad
+    # terrain was found only after the step-map table's seconds
+    r = cli("compare", *args, cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], r.stderr
+    assert not (tmp_path / "compare").exists()
+
+
 def test_bad_terrain_json_is_one_line(tmp_path):
     f = tmp_path / "bad.json"
     f.write_text(json.dumps({"blocks": [[0, 1, 0], [0.5, 2, 0]], "length": 2}))

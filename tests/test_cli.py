@@ -26,35 +26,27 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, words):
 
 
 @pytest.mark.parametrize("args, words", [
-    (("--extra-steps", "5"), "--extra-steps"),
-    (("--horizon", "-1"), "horizon must be a positive distance"),
-    (("--horizon", "0.5"), "shorter than the shortest step"),
-    (("--leg-length", "0"), "leg length"),
+    (("run", "--extra-steps", "5"), "--extra-steps"),
+    (("run", "--horizon", "-1"), "horizon must be a positive distance"),
+    (("run", "--horizon", "0.5"), "shorter than the shortest step"),
+    (("run", "--leg-length", "0"), "leg length"),
+    # a negative count used to run no replans, silently; a bad terrain was
+    # found only after the step-map table's seconds
+    (("compare", "--scipy-replans", "-1"), "replan count"),
+    (("compare", "--terrains", "foo:1"), "unknown terrain kind 'foo'"),
+    (("compare", "--terrains", "stones"), "kind:seed"),
 ])
-def test_a_bad_run_option_is_refused_before_any_work(tmp_path, args, words):
-    # without --quiet: a refusal before any work prints neither the "loading
-    # the planner's kernels" line nor a progress bar, and ends on the error
-    # (argparse's type checks print their usage lines first)
-    r = cli("run", *args, cwd=tmp_path)
-    assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert words in r.stderr.strip().splitlines()[-1], r.stderr
-    assert "loading" not in r.stderr and "hopping" not in r.stderr
-    assert not (tmp_path / "runs").exists()
-
-
-@pytest.mark.parametrize("args, words", [
-    (("--scipy-replans", "-1"), "replan count"),
-    (("--terrains", "foo:1"), "unknown terrain kind 'foo'"),
-    (("--terrains", "stones"), "kind:seed"),
-])
-def test_a_bad_compare_option_is_refused_before_any_work(tmp_path, args, words):
-    # a negative replan count used to run no replans, silently; a bad
-    # terrain was found only after the step-map table's seconds
-    r = cli("compare", *args, cwd=tmp_path)
+def test_a_bad_option_is_refused_before_any_work(tmp_path, args, words):
+    # without --quiet: a refusal before any work prints neither run's
+    # "loading the planner's kernels" line, nor a progress bar, nor compare's
+    # progress, and ends on the error (argparse's own checks print their
+    # usage lines first); no output folder is made
+    r = cli(*args, cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and words in lines[0], r.stderr
-    assert not (tmp_path / "compare").exists()
+    assert words in lines[-1] and (len(lines) == 1 or lines[0].startswith("usage:")), r.stderr
+    assert not any(w in r.stderr for w in ("loading", "hopping", "..."))
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "compare").exists()
 
 
 def test_bad_terrain_json_is_one_line(tmp_path):

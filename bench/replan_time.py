@@ -2,13 +2,13 @@
 QP solves (by the path that solved them), Newton Hessians and evaluations.
 
 Runs the surrogate planner on the given terrains with timers wrapped
-around four methods of `sqp.SQPSolver` (`_solve_qp_data`, the QP solve by
+around three methods of `sqp.SQPSolver` (`_solve_qp_data`, the QP solve by
 any path; `_set_exact_hessian`; `_evaluate`, the NLP at a point) and
-`horizon.HorizonPlanner.plan`. The three parts are disjoint; "the rest" is
-the replan time less their sum: the SQP loop's own Python, line searches
-and tests, the regions' sequences and cold starts. The timers add about a
-microsecond a call, so the replan times here are a little longer than in
-`bench/planner.py`; the iteration and QP counts are the same.
+around `horizon.HorizonPlanner.plan`. The three parts are disjoint; "the
+rest" is the replan time less their sum: the SQP loop's own Python, line
+searches and tests, the regions' sequences and cold starts. The timers
+themselves cost a little, so the replan times here run a little above
+`bench/planner.py`'s; the iteration and QP counts are the same.
 
 A QP is solved by the first of these that works (`sqp.py`, module
 docstring): the active-set solve on its warm start's active set; for a
@@ -111,9 +111,7 @@ def main():
           f"{1e6 * total / max(its.sum(), 1):.0f} us per SQP iteration\n")
     print("| part | calls per replan | us per call | share of replan time | ADMM iterations per call |")
     print("| --- | --- | --- | --- | --- |")
-    parts = [k for k in seconds]
-    parts.sort(key=lambda k: -seconds[k])
-    for k in parts:
+    for k in sorted(seconds, key=lambda k: -seconds[k]):
         admm = counts.get(k + " (ADMM)")
         print(f"| {k} | {counts[k] / n:.2f} | {1e6 * seconds[k] / counts[k]:.0f} | "
               f"{100 * seconds[k] / total:.1f} % | "

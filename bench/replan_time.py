@@ -12,8 +12,10 @@ themselves cost a little, so the replan times here run a little above
 
 A QP is solved by the first of these that works (`sqp.py`, module
 docstring): the active-set solve on its warm start's active set; for a
-restoration QP, the primal active-set method from p = 0; OSQP's ADMM to
-1e-3, then the active-set solve from ADMM's point; ADMM on to 1e-5.
+restoration QP, the primal active-set method from p = 0; the dual
+active-set method (Goldfarb-Idnani, `dualqp.py`), which may also prove it
+inconsistent; OSQP's ADMM to 1e-3, then the active-set solve from ADMM's
+point; ADMM on to 1e-5.
 
     python bench/replan_time.py [--seeds 0 1 2 3 4 5 6 7 8 9] [--kinds stones stairs mixed]
 """
@@ -48,6 +50,7 @@ def instrument():
     def qp(self, p_ws, y_ws, P, jd, polish=True, matrices=True, p_feasible=None):
         warm, primal, finished = (self.warm_active_set_solves, self.primal_active_set_solves,
                                   self.active_set_solves)
+        dual = dict(self.dual_verdicts)
         admm = self._n_qp_iter
         t0 = time.perf_counter()
         out = solve_qp_data(self, p_ws, y_ws, P, jd, polish, matrices, p_feasible)
@@ -57,6 +60,10 @@ def instrument():
             path = "primal active set from p = 0"
         elif self.warm_active_set_solves > warm:
             path = "active set of the warm start"
+        elif self.dual_verdicts[sqp.DUAL_SOLVED] > dual[sqp.DUAL_SOLVED]:
+            path = "dual active set"
+        elif self.dual_verdicts[sqp.DUAL_INFEASIBLE] > dual[sqp.DUAL_INFEASIBLE]:
+            path = "dual active set: inconsistent"
         elif self.active_set_solves > finished:
             path = "ADMM to 1e-3, then active set"
         elif out[0] == _SOLVED:

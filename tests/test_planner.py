@@ -274,10 +274,11 @@ def test_flat_run_with_exact_planner(model):
     assert rec["energy"] == pytest.approx(sum(s["energy"] for s in rec["steps"]))
     assert rec["mcot"] == pytest.approx(rec["energy"] / rec["distance"])
     # work counters: every executed step comes from a replan that solved a
-    # start, in SQP iterations, some of whose QPs needed ADMM (a QP solved
-    # on its warm start's active set takes none)
+    # start, in SQP iterations; ADMM iterations come only from QPs that
+    # reached OSQP (the dense active-set methods take none)
     c = rec["counters"]
-    assert c["sqp_iterations"] > 0 and c["admm_iterations"] > 0
+    assert c["sqp_iterations"] > 0
+    assert (c["admm_iterations"] > 0) == (c["osqp_solves"] > 0)
     assert c["solves"] >= len(rec["steps"])
 
 
@@ -405,13 +406,16 @@ def test_surrogate_planner_arrives_on_several_seeds(kind, monkeypatch):
         assert_arrived_safely(res, terr)
         admm += res.counters["admm_iterations"]
         sqp_iterations += res.counters["sqp_iterations"]
-    # A budget, not a timing: the active-set solves (planner/qpcheck.py)
-    # finish most QPs after few ADMM iterations or none. These runs take
-    # 85-150 per SQP iteration; before them, 350-490.
-    assert admm <= 250 * sqp_iterations
-    # and no QP gets more ADMM iterations than the planner allows (before
-    # QP_ADMM_LIMITS, QPs of these runs went on to the 1000 of adaptive rho)
-    assert per_solve and max(per_solve) <= QP_ADMM_LIMITS["max_iter"]
+    # A budget, not a timing: the dense active-set methods (planner/qpcheck.py,
+    # planner/dualqp.py) leave OSQP at most one QP in a hundred SQP
+    # iterations (none on the 450 benchmark terrains; before the dual
+    # method, these runs took 85-150 ADMM iterations per SQP iteration)
+    assert len(per_solve) <= 0.01 * sqp_iterations
+    assert admm == sum(per_solve)
+    # and no QP that does reach OSQP gets more ADMM iterations than the
+    # planner allows (before QP_ADMM_LIMITS, some went on to the 1000 of
+    # adaptive rho)
+    assert max(per_solve, default=0) <= QP_ADMM_LIMITS["max_iter"]
 
 
 def test_preview_of_six_crosses_stepping_stones_seed_9():

@@ -835,6 +835,57 @@ def test_active_set_first_skips_osqp_near_the_solution():
     assert len(calls[True]) < len(calls[False])
 
 
+def _osqp_calls(solver):
+    """Count the calls of the solver's OSQP instance."""
+    calls = []
+    real = solver.qp.solve
+
+    def counted(**kw):
+        calls.append(1)
+        return real(**kw)
+
+    solver.qp.solve = counted
+    return calls
+
+
+def test_the_dual_method_leaves_no_qp_to_osqp():
+    """With the dual method after the warm start's active set, HS071's QPs
+    are all solved without OSQP, and the solve reaches the known optimum."""
+    solver = SQPSolver(hs071(), coarse_eps=1e-3, active_set_first=True, dual_active_set=True)
+    calls = _osqp_calls(solver)
+    res = solver.solve(HS071_START)
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    assert solver.dual_verdicts[sqp.DUAL_SOLVED] >= 1
+    assert calls == [] and res.qp_iterations == 0
+
+
+def test_a_qp_the_dual_method_proves_inconsistent_skips_osqp():
+    # x0 >= 1 and x0 <= 0 (test_inconsistent_constraints_report_infeasible)
+    def fun(x):
+        return x @ x, 2 * x, np.array([x[0], x[0]]), np.array([[1.0, 0], [1, 0]])
+
+    problem = DenseProblem(2, 2, fun, cl=[1.0, -np.inf], cu=[np.inf, 0.0])
+    solver = SQPSolver(problem, active_set_first=True, dual_active_set=True)
+    calls = _osqp_calls(solver)
+    res = solver.solve(np.array([0.5, 0.3]))
+    assert res.status == "infeasible"
+    assert solver.dual_verdicts[sqp.DUAL_INFEASIBLE] >= 1
+    assert calls == []
+
+
+def test_a_qp_the_dual_method_fails_on_goes_to_osqp(monkeypatch):
+    monkeypatch.setattr(sqp, "dual_active_set_solve", lambda *args: sqp.DUAL_FAILED)
+    monkeypatch.setattr(sqp, "active_set_solve", lambda *args: False)
+    # (without coarse_eps: one OSQP solve per QP)
+    solver = SQPSolver(hs071(), active_set_first=True, dual_active_set=True)
+    calls = _osqp_calls(solver)
+    res = solver.solve(HS071_START)
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, HS071_X, atol=1e-6)
+    assert solver.dual_verdicts[sqp.DUAL_FAILED] == len(calls) > 0
+
+
 def test_osqp_gets_the_matrices_it_missed(monkeypatch):
     """A QP solved without OSQP leaves OSQP's P and A behind; the next QP
     that OSQP solves with the same matrices (matrices=False, as for a

@@ -116,6 +116,7 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
         counters["solves"] += 1
         counters["sqp_iterations"] += res.iterations
         counters["admm_iterations"] += res.qp_iterations
+        counters["osqp_solves"] += res.osqp_solves
         usable = res.max_violation <= FEASIBLE_TOL and np.isfinite(res.f)
         # a solve that ended infeasible is no plan: keep its start
         return (res.x.reshape(n, NV) if usable else W_start), res, usable

@@ -73,6 +73,13 @@ QP_COARSE_EPS = 1e-3
 # -24 %, one run's MCOT moved (stones:3 -0.9 %). (The baseline's solves,
 # N about 15, keep plain OSQP: a dense active-set solve grows as n^3.)
 QP_ACTIVE_SET_FIRST = True
+# A QP that the warm start's active set does not solve goes to the dual
+# active-set method (sqp.py, dual_active_set; dualqp.py) before OSQP: on
+# seeds 0-9, twice, paired in one process, replan median -26 % and -24 %,
+# p99 -21 % and -18 %, SQP iterations -0.2 %; on the 450 terrains of seeds
+# 0-149 all arrive, mean MCOT 0.2606 against 0.2605, and no QP is left to
+# OSQP.
+QP_DUAL_ACTIVE_SET = True
 # A start whose l1 violation exceeds this takes the restoration step first
 # (sqp.py, restore_first): at the starts of seeds 0-9 above 3, 70 % of the
 # first QPs were inconsistent, between 1 and 3 43 %, between 0.3 and 1 20 %,
@@ -208,6 +215,7 @@ class Plan:
     solves: int = 0
     iterations: int = 0
     qp_iterations: int = 0   # OSQP (ADMM) iterations over all starts
+    osqp_solves: int = 0     # QPs that reached OSQP, over all starts
     time_s: float = 0.0
     tried: list = field(default_factory=list)
     fallback: bool = False   # candidates are near misses, not feasible plans
@@ -253,7 +261,8 @@ class HorizonPlanner:
                                                  coarse_eps=QP_COARSE_EPS,
                                                  active_set_first=QP_ACTIVE_SET_FIRST,
                                                  restore_first=RESTORE_FIRST,
-                                                 fixed_rho_retry=QP_FIXED_RHO_RETRY))
+                                                 fixed_rho_retry=QP_FIXED_RHO_RETRY,
+                                                 dual_active_set=QP_DUAL_ACTIVE_SET))
         return self._solvers[key]
 
     def prepare(self):
@@ -433,6 +442,7 @@ class HorizonPlanner:
             plan.solves += 1
             plan.iterations += res.iterations
             plan.qp_iterations += res.qp_iterations
+            plan.osqp_solves += res.osqp_solves
             cand = Candidate(N, terminal, seq, res.x.copy(), float(res.f), res.status,
                              res.iterations, float(res.max_violation), warm)
             plan.tried.append(cand)

@@ -74,6 +74,19 @@ satisfies its rows: its Hessian ``J_V'J_V`` is nearly singular, and there
 the primal-dual steps cycle and ADMM crawls, while the primal method's
 iterates stay feasible and its objective never rises.
 
+With ``dual_active_set`` (the planner's setting), a QP that neither of
+those solves goes to the dual active-set method of Goldfarb and Idnani
+(:mod:`.dualqp`) before OSQP. It needs no start, finds the exact solution
+of the strictly convex QP (``B`` is positive definite) or proves the rows
+inconsistent, and its solution is kept only if it passes the same
+optimality test. OSQP then solves only what the dense methods cannot
+certify. On the planner's QPs (n = 8 N) the dual method takes about 30 us
+at N = 3, where OSQP's ADMM took 300-600 us; on the 450 benchmark
+terrains of seeds 0-149 no QP was left to OSQP (BENCHMARKS.md). Every
+inconsistency it reported on seeds 0-2 (56 QPs) was confirmed by OSQP at
+eps 1e-9; ten of them the planner's OSQP at 1e-5 had called solved, with
+rows violated by 3e-6 to 1e-3.
+
 OSQP outcomes are handled as follows:
 
 * solved, solved-inaccurate or time limit: the step is used if it is
@@ -212,7 +225,8 @@ Counting
 --------
 ``iterations`` is the number of SQP iterations (each builds one QP model; a
 recovery re-solve counts in ``qp_iterations`` but not as a new iteration),
-``qp_iterations`` the total of OSQP's ADMM iterations and ``evaluations`` the
+``qp_iterations`` the total of OSQP's ADMM iterations, ``osqp_solves`` the
+QPs that reached OSQP (the dense methods above left them) and ``evaluations`` the
 exact number of ``problem.evaluate`` calls (one at the start point plus one
 per line-search trial; the accepted trial's derivatives are reused).
 """
@@ -231,6 +245,9 @@ from scipy import sparse
 from ..errors import SurrogateHopError
 from .qpcheck import (active_set_solve, dense_jacobian, load_kernels as load_qp_kernels,
                       primal_active_set_solve)
+from .dualqp import (FAILED as DUAL_FAILED, INFEASIBLE as DUAL_INFEASIBLE,
+                     SOLVED as DUAL_SOLVED, dual_active_set_solve,
+                     load_kernels as load_dual_kernels)
 
 # --- OSQP -------------------------------------------------------------------
 # osqp >= 1.0 setting names (0.6 called polishing "polish").  The SQP's
@@ -277,6 +294,7 @@ _QP_INFEASIBLE = frozenset(int(s) for s in (
     osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
 ))
 _QP_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+_QP_PRIMAL_INFEASIBLE_STATUS = int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE)
 _QP_MAX_ITER = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 # OSQP's adaptive rho can run away on the planner's QPs: on some, its
 # estimate climbs to 1e3-1e6 and the dual residual stalls at 1e-2 until the
@@ -319,6 +337,8 @@ ACTIVE_SET_UPDATES = 8
 # p = 0 when their warm start's active set fails: their Hessian J_V'J_V is
 # nearly singular, and there the primal-dual steps cycle and ADMM crawls.
 PRIMAL_ACTIVE_SET_ITER = 100
+# Limit on active-set changes of the dual method (dualqp, dual_active_set).
+DUAL_ACTIVE_SET_CHANGES = 200
 _QP_OK, _QP_PRIMAL_INFEASIBLE, _QP_FAILED = 0, 1, 2
 # The QP of an iteration: the ordinary one; the restoration QP, when that is
 # infeasible; the held QP, when the restoration step cannot lower the merit.
@@ -696,7 +716,7 @@ def load_kernels():
     idx = np.zeros(1, dtype=np.int64)
     _restoration_qp(np.ones(1), idx, idx, np.ones(m, dtype=np.bool_), RESTORATION_REG,
                     l, u, P, q)
-    return load_qp_kernels()
+    return load_qp_kernels() and load_dual_kernels()
 
 
 @dataclass
@@ -726,6 +746,8 @@ class SQPResult:
         SQP iterations (QP models built).
     qp_iterations : int
         Total OSQP (ADMM) iterations, recovery re-solves included.
+    osqp_solves : int
+        QPs that reached OSQP (not solved by the dense active-set methods).
     evaluations : int
         Calls of ``problem.evaluate``.
     max_violation : float
@@ -745,6 +767,7 @@ class SQPResult:
     status: str
     iterations: int
     qp_iterations: int
+    osqp_solves: int
     evaluations: int
     max_violation: float
     kkt: float
@@ -842,6 +865,14 @@ class SQPSolver:
         (default True). With False, it is taken as an inconsistent
         linearisation at once, as one that neither instance solves is, and
         the restoration step follows.
+    dual_active_set : bool, optional
+        Before OSQP, solve the QP by the Goldfarb-Idnani dual method
+        (:func:`.dualqp.dual_active_set_solve`); its solution is kept if it
+        passes the optimality test, and the QP is taken as inconsistent if
+        the method proves it so. Needs a positive definite ``B``: the
+        Newton Hessian, BFGS and the regularised retries all are; where
+        the Cholesky factorisation fails, OSQP solves the QP. Default
+        False.
 
     Attributes
     ----------
@@ -862,6 +893,10 @@ class SQPSolver:
         primal method.
     primal_active_set_solves : int
         Those of them solved by the primal method (restoration QPs).
+    dual_verdicts : dict
+        Outcomes of the dual method (``dual_active_set``), over the solver's
+        life: counts keyed by :data:`.dualqp.SOLVED`, ``INFEASIBLE`` and
+        ``FAILED`` (the QP then went to OSQP).
     P_nnz, A_nnz : int
         Fixed number of stored entries of the QP matrices ``P`` and ``A``.
     max_iter, abandon, stall_iterations
@@ -873,7 +908,7 @@ class SQPSolver:
                  keep_hessian=True, max_line_search=MAX_LINE_SEARCH,
                  hessian="bfgs", abandon=None, stall_iterations=None, cost_bound=None,
                  cost_ceiling=None, coarse_eps=None, active_set_first=False, restore_first=None,
-                 fixed_rho_retry=True):
+                 fixed_rho_retry=True, dual_active_set=False):
         n, m = int(problem.n), int(problem.m)
         if hessian not in ("bfgs", "exact"):
             raise SurrogateHopError(f"hessian must be 'bfgs' or 'exact', got {hessian!r}")
@@ -896,8 +931,12 @@ class SQPSolver:
                                               "a violation >= 0", lambda v: v >= 0.0)
         self.fixed_rho_retry = bool(fixed_rho_retry)
         self.warm_active_set_solves = 0   # ... without OSQP
+        self.dual_active_set = bool(dual_active_set)
+        self.dual_verdicts = {DUAL_SOLVED: 0, DUAL_INFEASIBLE: 0, DUAL_FAILED: 0}
         self.primal_active_set_solves = 0   # ... of which by the primal method
         self._qp_stale = False   # OSQP's P and A lag behind the data arrays
+        self._foreign_duals = False   # the next QP's warm start is another solve's
+        self._n_osqp = 0   # QPs that reached OSQP in this solve
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
             raise SurrogateHopError(
@@ -1142,7 +1181,9 @@ class SQPSolver:
             np.maximum(uc, 0.0, out=uc)
         # The pattern is frozen at setup: the data arrays must match it.
         assert self._Px.size == self.P_nnz and self._Ax.size == self.A_nnz
-        status, p, y = self._solve_qp_data(p_ws, y_ws, self._B, jd, matrices=matrices)
+        status, p, y = self._solve_qp_data(p_ws, y_ws, self._B, jd, matrices=matrices,
+                                           warm=not self._foreign_duals)
+        self._foreign_duals = False
         if status == _QP_MAX_ITER and not hold:
             # neither instance solved it: taken as inconsistent (see the
             # comment at ADAPTIVE_RHO_ITER)
@@ -1155,7 +1196,8 @@ class SQPSolver:
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
-    def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True, p_feasible=None):
+    def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True, p_feasible=None,
+                       warm=True):
         """Solve the QP in the data arrays (``_Px``, ``_Ax``, ``_q``, ``_l``,
         ``_u``; ``P`` and ``jd`` the same matrices, dense and as Jacobian
         values) from ``(p_ws, y_ws)``; returns ``(status, p, y)``, OSQP's
@@ -1175,10 +1217,18 @@ class SQPSolver:
         ``p_feasible``: a point known to satisfy the QP's rows; with
         ``active_set_first``, a warm start whose active set fails is
         followed by the primal active-set method from it
-        (:data:`PRIMAL_ACTIVE_SET_ITER`) before OSQP.
+        (:data:`PRIMAL_ACTIVE_SET_ITER`) before OSQP. With
+        ``dual_active_set``, the dual method comes next, before OSQP; its
+        proof of inconsistency returns OSQP's primal-infeasible status.
+        ``warm=False`` (with ``dual_active_set``): the warm start's active
+        set is not tried. A solve's first ordinary QP without ``y0`` gets
+        this: its warm start carries another solve's multipliers, whose
+        active set failed on 86 % of such QPs (seeds 0-9). Skipping that try
+        took the replan median -4.4 % and mean -2.7 % (seeds 0-9 twice,
+        paired in one process), SQP iterations +0.1 %, the same mean MCOT.
         """
         qp = self.qp
-        if self.active_set_first:
+        if self.active_set_first and (warm or not self.dual_active_set):
             solution = self._active_set_solve(P, jd, p_ws, y_ws)
             if solution is None and p_feasible is not None:
                 solution = self._primal_active_set_solve(P, jd, p_feasible, y_ws)
@@ -1186,6 +1236,19 @@ class SQPSolver:
                 self.warm_active_set_solves += 1
                 self._qp_stale |= matrices
                 return (_QP_SOLVED,) + solution
+        if self.dual_active_set:
+            p_out, y_out = np.empty(self.n), np.empty(self.m + self.n)
+            verdict = dual_active_set_solve(P, self._q, jd, self._jac_rows, self._jac_cols,
+                                            self._l, self._u, ACTIVE_SET_TOL,
+                                            DUAL_ACTIVE_SET_CHANGES, p_out, y_out)
+            self.dual_verdicts[verdict] += 1
+            if verdict == DUAL_SOLVED:
+                self._qp_stale |= matrices
+                return _QP_SOLVED, p_out, y_out
+            if verdict == DUAL_INFEASIBLE:
+                self._qp_stale |= matrices
+                return _QP_PRIMAL_INFEASIBLE_STATUS, None, None
+        self._n_osqp += 1
         if matrices or self._qp_stale:
             qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
             self._qp_stale = False
@@ -1483,6 +1546,8 @@ class SQPSolver:
             self.reset_hessian()
         self._n_eval = 0
         self._n_qp_iter = 0
+        self._n_osqp = 0
+        self._foreign_duals = y0 is None
         self._passed = None
 
         f, g, c, jd = self._evaluate(x, at_start=True)
@@ -1687,6 +1752,7 @@ class SQPSolver:
             x=x.copy(), y=np.array(y, dtype=float), f=float(f),
             success=status == "converged", status=status,
             iterations=iterations, qp_iterations=self._n_qp_iter,
+            osqp_solves=self._n_osqp,
             evaluations=self._n_eval, max_violation=max_violation,
             kkt=stat, complementarity=comp,
             time_s=time.perf_counter() - t_start)

@@ -1,0 +1,341 @@
+r"""The dual active-set method of Goldfarb and Idnani for the SQP's QPs.
+
+The QPs of :mod:`.sqp` are small and dense (``n`` = 8 N variables, a few
+dozen rows) and, with the Newton Hessian made positive definite, strictly
+convex:
+
+.. math::
+
+    \min_p \tfrac12 p' P p + q' p \quad\text{s.t.}\quad l \le A p \le u,
+    \qquad A = [J; I],
+
+in OSQP's row order and sign convention (:mod:`.qpcheck`). For such a QP the
+dual method of D. Goldfarb and A. Idnani (Math. Programming 27, 1983) needs
+no feasible start and no warm start: it begins at the unconstrained minimum
+``-P^{-1} q`` and adds violated constraints one at a time, dropping any
+active one whose multiplier would turn negative, so that every iterate is
+the optimum of the QP on the constraints active so far. The dual objective
+rises with every change of the active set, so the method ends after finitely
+many changes: at the solution, or where a violated constraint cannot be
+added because no active inequality can make way for it, which proves the QP
+infeasible (an inconsistent linearisation, in the SQP).
+
+The implementation follows the paper's numerically stable form: with ``P =
+L L'``, it keeps ``H = L^{-T} Q`` and an upper triangular ``R`` with ``H' N
+= [R; 0]``, ``N`` the active constraints' normals, updated by Givens
+rotations when a constraint is added or dropped (O(n^2) each). The primal
+step direction is ``H_2 H_2' n`` (the columns of ``H`` beyond the active
+count), the change of the active multipliers ``R^{-1} H_1' n``. Equality
+rows are added first and never dropped.
+
+The result is returned only if it passes the optimality test of
+:func:`.qpcheck.active_set_solve` (:func:`.qpcheck._kkt_holds`), so rounding
+in a nearly degenerate QP makes the method fail, never mislead: the caller
+then hands the QP to OSQP.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .qpcheck import _dense, _kkt_holds
+
+SOLVED = 1
+INFEASIBLE = -1
+FAILED = 0
+
+# A constraint's normal whose part outside the active normals' span is below
+# this, relative to its whole length (both in the metric of P^{-1}), is taken
+# as dependent on them.
+DEPENDENT = 1e-12
+# A row is taken as violated beyond this fraction of the optimality test's
+# tolerance, so the result passes the test's feasibility part.
+VIOLATION_SHARE = 0.1
+
+
+@njit(cache=True)
+def _normal(J, i, sign, out):
+    """``sign`` times row ``i`` of ``A = [J; I]``, into ``out``."""
+    m, n = J.shape
+    if i < m:
+        for j in range(n):
+            out[j] = sign * J[i, j]
+    else:
+        for j in range(n):
+            out[j] = 0.0
+        out[i - m] = sign
+
+
+@njit(cache=True)
+def _rotate(T, j, k, c, s):
+    """Columns ``j, k`` of ``H`` times the rotation ``[[c, -s], [s, c]]``,
+    on ``T = H'`` (rows ``j, k``, contiguous)."""
+    for r in range(T.shape[1]):
+        a, b = T[j, r], T[k, r]
+        T[j, r] = c * a + s * b
+        T[k, r] = -s * a + c * b
+
+
+@njit(cache=True)
+def _drop(T, R, active, sign, mult, n_active, k):
+    """Remove the active constraint at position ``k``; the new count.
+
+    Deleting column ``k`` of ``R`` leaves it upper Hessenberg from column
+    ``k`` on; rotations of rows ``j, j + 1`` restore the triangle, and the
+    same rotations of the columns of ``H`` keep ``H' N = [R; 0]``.
+    """
+    for j in range(k, n_active - 1):
+        active[j], sign[j], mult[j] = active[j + 1], sign[j + 1], mult[j + 1]
+        for r in range(n_active):
+            R[r, j] = R[r, j + 1]
+    n_active -= 1
+    for r in range(R.shape[0]):
+        R[r, n_active] = 0.0
+    for j in range(k, n_active):
+        a, b = R[j, j], R[j + 1, j]
+        if b == 0.0:
+            continue
+        h = math.hypot(a, b)
+        c, s = a / h, b / h
+        for col in range(j, n_active):
+            ra, rb = R[j, col], R[j + 1, col]
+            R[j, col] = c * ra + s * rb
+            R[j + 1, col] = -s * ra + c * rb
+        R[j + 1, j] = 0.0
+        _rotate(T, j, j + 1, c, s)
+    return n_active
+
+
+@njit(cache=True)
+def dual_active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, tol, max_changes,
+                          x_out, y_out):
+    """Solve the strictly convex QP by the Goldfarb-Idnani dual method.
+
+    Parameters
+    ----------
+    P, q, jd, jac_rows, jac_cols, l, u
+        The QP, as for :func:`.qpcheck.active_set_solve` (only the upper
+        triangle of ``P`` is read; it must be positive definite).
+    tol : float
+        The optimality test's tolerance (:func:`.qpcheck._kkt_holds`); rows
+        are added while violated by more than ``VIOLATION_SHARE`` of it.
+    max_changes : int
+        Limit on the active set's changes (additions and drops).
+    x_out, y_out : ndarray, shapes (n,) and (m + n,)
+        Receive the solution, with OSQP's multipliers (``y_i > 0``: upper
+        bound of row ``i`` active, ``y_i < 0``: lower).
+
+    Returns
+    -------
+    int
+        :data:`SOLVED` if ``(x_out, y_out)`` passed the optimality test;
+        :data:`INFEASIBLE` if a violated row could not be added (the QP's
+        rows are inconsistent, up to rounding); :data:`FAILED` if ``P`` is
+        not positive definite, the change limit was reached or the result
+        failed the test.
+    """
+    n = q.size
+    m = l.size - n
+    J, Ps = _dense(P, jd, jac_rows, jac_cols, m, n)
+    # P = L L' (Cholesky), then H = L^{-T}, upper triangular
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = Ps[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return FAILED
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            s = Ps[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    # T = H' = L^{-1}, lower triangular: row j of T is column j of H
+    T = np.zeros((n, n))
+    for i in range(n):
+        for c in range(i + 1):
+            s = 1.0 if i == c else 0.0
+            for k in range(c, i):
+                s -= L[i, k] * T[k, c]
+            T[i, c] = s / L[i, i]
+    # the unconstrained minimum x = -P^{-1} q = -H H' q
+    w = np.empty(n)
+    for j in range(n):
+        s = 0.0
+        for i in range(j + 1):
+            s += T[j, i] * q[i]
+        w[j] = s
+    x = np.zeros(n)
+    for j in range(n):
+        for i in range(j + 1):
+            x[i] -= T[j, i] * w[j]
+
+    R = np.zeros((n, n))
+    active = np.empty(n, dtype=np.int64)   # the active rows, in order
+    sign = np.empty(n)                     # +1: l <= a'p held, -1: a'p <= u
+    mult = np.empty(n)                     # their multipliers, >= 0 if inequality
+    state = np.zeros(m + n, dtype=np.int64)   # 1 active, 2 implied equality
+    n_active = 0
+    normal = np.empty(n)
+    nonzero = np.empty(n, dtype=np.int64)   # the normal's nonzero entries
+    d = np.empty(n)
+    z = np.empty(n)
+    r = np.empty(n)
+    changes = 0
+    equalities_done = False
+    eq_next = 0
+    while True:
+        # the next row to add: the equality rows in order, then the most
+        # violated inequality (violation over the row's length)
+        pick, pick_sign = -1, 0.0
+        if not equalities_done:
+            while eq_next < m + n and l[eq_next] != u[eq_next]:
+                eq_next += 1
+            if eq_next == m + n:
+                equalities_done = True
+            else:
+                pick = eq_next
+                eq_next += 1
+                a = 0.0
+                _normal(J, pick, 1.0, normal)
+                for j in range(n):
+                    a += normal[j] * x[j]
+                pick_sign = 1.0 if a <= l[pick] else -1.0
+        if equalities_done:
+            worst = 0.0
+            for i in range(m + n):
+                if state[i] != 0:
+                    continue
+                a = x[i - m] if i >= m else 0.0
+                norm = 1.0
+                if i < m:
+                    norm = 0.0
+                    for j in range(n):
+                        a += J[i, j] * x[j]
+                        norm += J[i, j] * J[i, j]
+                    norm = math.sqrt(norm)
+                    if norm == 0.0:
+                        # an empty row: violated, no step can mend it
+                        if (l[i] > VIOLATION_SHARE * tol * (1.0 + abs(l[i]))
+                                or u[i] < -VIOLATION_SHARE * tol * (1.0 + abs(u[i]))):
+                            return INFEASIBLE
+                        continue
+                if l[i] - a > VIOLATION_SHARE * tol * (1.0 + abs(l[i])):
+                    v = (l[i] - a) / norm
+                    if v > worst:
+                        worst, pick, pick_sign = v, i, 1.0
+                elif a - u[i] > VIOLATION_SHARE * tol * (1.0 + abs(u[i])):
+                    v = (a - u[i]) / norm
+                    if v > worst:
+                        worst, pick, pick_sign = v, i, -1.0
+            if pick < 0:
+                break
+        _normal(J, pick, pick_sign, normal)
+        n_nonzero = 0
+        for j in range(n):
+            if normal[j] != 0.0:
+                nonzero[n_nonzero] = j
+                n_nonzero += 1
+        bound = l[pick] if pick_sign > 0.0 else -u[pick]
+        is_equality = l[pick] == u[pick]
+        new_mult = 0.0
+        while True:            # steps towards adding row ``pick``
+            changes += 1
+            if changes > max_changes:
+                return FAILED
+            d_norm = 0.0
+            for j in range(n):
+                s = 0.0
+                for i in range(n_nonzero):
+                    s += T[j, nonzero[i]] * normal[nonzero[i]]
+                d[j] = s
+                d_norm += s * s
+            z_norm = 0.0
+            for i in range(n):
+                z[i] = 0.0
+            for j in range(n_active, n):
+                z_norm += d[j] * d[j]
+                dj = d[j]
+                for i in range(n):
+                    z[i] += dj * T[j, i]
+            for j in range(n_active - 1, -1, -1):
+                s = d[j]
+                for k in range(j + 1, n_active):
+                    s -= R[j, k] * r[k]
+                r[j] = s / R[j, j]
+            slack = -bound
+            for j in range(n):
+                slack += normal[j] * x[j]
+            # the longest step before an active inequality's multiplier
+            # reaches zero (partial), and the one that satisfies the row (full)
+            t_partial, k_drop = np.inf, -1
+            for j in range(n_active):
+                if r[j] > 0.0 and l[active[j]] != u[active[j]]:
+                    ratio = max(mult[j], 0.0) / r[j]
+                    if ratio < t_partial:
+                        t_partial, k_drop = ratio, j
+            dependent = z_norm <= DEPENDENT * d_norm
+            t_full = np.inf if dependent else max(-slack, 0.0) / z_norm
+            if dependent and is_equality and abs(slack) <= VIOLATION_SHARE * tol * (
+                    1.0 + abs(bound)):
+                # an equality row the active equalities already imply
+                state[pick] = 2
+                break
+            t = min(t_partial, t_full)
+            if t == np.inf:
+                return INFEASIBLE
+            if not dependent:
+                for i in range(n):
+                    x[i] += t * z[i]
+            for j in range(n_active):
+                mult[j] -= t * r[j]
+            new_mult += t
+            if t_full <= t_partial:
+                # add the row: rotate d's tail into its first entry, then
+                # d's head is the new column of R
+                for j in range(n - 1, n_active, -1):
+                    if d[j] == 0.0:
+                        continue
+                    h = math.hypot(d[j - 1], d[j])
+                    c, s = d[j - 1] / h, d[j] / h
+                    d[j - 1], d[j] = h, 0.0
+                    _rotate(T, j - 1, j, c, s)
+                for j in range(n_active + 1):
+                    R[j, n_active] = d[j]
+                active[n_active], sign[n_active], mult[n_active] = pick, pick_sign, new_mult
+                n_active += 1
+                state[pick] = 1
+                break
+            state[active[k_drop]] = 0
+            n_active = _drop(T, R, active, sign, mult, n_active, k_drop)
+
+    side = np.zeros(m + n, dtype=np.int64)
+    for i in range(m + n):
+        y_out[i] = 0.0
+        if l[i] == u[i]:
+            side[i] = 2
+    for j in range(n_active):
+        i = active[j]
+        y_out[i] = -sign[j] * mult[j]
+        if l[i] != u[i]:
+            side[i] = -1 if sign[j] > 0.0 else 1
+    for j in range(n):
+        x_out[j] = x[j]
+    if _kkt_holds(Ps, q, J, l, u, side, x_out, y_out, tol):
+        return SOLVED
+    return FAILED
+
+
+def load_kernels():
+    """Solve ``min (x - 1)^2 / 2, 0 <= x <= 0.5``: this loads the kernel from
+    numba's cache (or compiles it on a fresh install) before a replan needs
+    it. True if it found x = 0.5."""
+    P, q = np.ones((1, 1)), np.array([-1.0])
+    jd, idx = np.empty(0), np.empty(0, dtype=np.int64)
+    l, u = np.array([0.0]), np.array([0.5])
+    x_out, y_out = np.empty(1), np.empty(1)
+    status = dual_active_set_solve(P, q, jd, idx, idx, l, u, 1e-9, 10, x_out, y_out)
+    return status == SOLVED and abs(x_out[0] - 0.5) < 1e-12

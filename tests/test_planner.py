@@ -296,19 +296,21 @@ def test_warm_up_leaves_the_runs_after_it_unchanged():
 
 
 def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
-    """The kernels of the restoration QP (its assembly, the primal method)
-    and the active-set solve are loaded by the warm-up, though its plans on
-    level ground may need no restoration: otherwise a replan pays for the
-    load, or for the compilation on a fresh install. So is the exact map
-    of the check and the plant, and so are the small kernels of every
-    replan (the cold starts, the SQP loop's measures)."""
-    code = ("from surrogate_hop.planner import make_model, nlp, qpcheck, regions, run, sqp, warm_up\n"
+    """The kernels of the restoration QP (its assembly, the primal method),
+    the active-set solve and the dual method are loaded by the warm-up,
+    though its plans on level ground may need no restoration: otherwise a
+    replan pays for the load, or for the compilation on a fresh install.
+    So is the exact map of the check and the plant, and so are the small
+    kernels of every replan (the cold starts, the SQP loop's measures)."""
+    code = ("from surrogate_hop.planner import (dualqp, make_model, nlp, qpcheck, regions, run,"
+            " sqp, warm_up)\n"
             "from surrogate_hop.terrain import Terrain\n"
             "from surrogate_hop.exact import stepmap\n"
             "kernels = (qpcheck.active_set_solve, qpcheck.primal_active_set_solve,"
             " sqp._restoration_qp, stepmap.touchdown_on_blocks, regions._cold_start,"
             " sqp._jacobian_product, sqp._violation_kernel, sqp._feasibility_kernel,"
-            " nlp._same_point)\n"
+            " sqp._abs_max, sqp._abs_diff_max, sqp._trial_point,"
+            " dualqp.dual_active_set_solve, nlp._same_point)\n"
             "model = make_model('surrogate')\n"
             "warm_up(model)\n"
             "print(*[len(k.signatures) for k in kernels])\n"
@@ -322,7 +324,7 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
                          check=True)
     # loaded by the warm-up, with the signatures that a run's restoration
     # QPs and exact steps then use (no new compilation in them)
-    assert out.stdout.split() == ["1"] * 19
+    assert out.stdout.split() == ["1"] * 27
 
 
 def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):

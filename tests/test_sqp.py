@@ -540,14 +540,20 @@ def test_loop_kernels_give_numpys_bits():
         rows, cols = np.nonzero(rng.random((m, n)) < 0.4)
         jd = rng.normal(size=rows.size) * 10.0 ** rng.uniform(-6, 6, rows.size)
         v, p = rng.normal(size=m), rng.normal(size=n)
-        assert np.array_equal(sqp._jacobian_product(jd, cols, rows, v, n),
-                              np.bincount(cols, weights=jd * v[rows], minlength=n))
-        assert np.array_equal(sqp._jacobian_product(jd, rows, cols, p, m),
-                              np.bincount(rows, weights=jd * p[cols], minlength=m))
+        jtv, jp = np.full(n, np.nan), np.full(m, np.nan)   # the kernel zeroes them
+        sqp._jacobian_product(jd, cols, rows, v, jtv)
+        sqp._jacobian_product(jd, rows, cols, p, jp)
+        assert np.array_equal(jtv, np.bincount(cols, weights=jd * v[rows], minlength=n))
+        assert np.array_equal(jp, np.bincount(rows, weights=jd * p[cols], minlength=m))
         J = np.zeros((m, n))
         J[rows, cols] = jd
-        np.testing.assert_allclose(sqp._jacobian_product(jd, cols, rows, v, n), J.T @ v,
-                                   rtol=1e-12, atol=1e-12 * np.abs(J).max())
+        np.testing.assert_allclose(jtv, J.T @ v, rtol=1e-12, atol=1e-12 * np.abs(J).max())
+        assert sqp._abs_max(v) == abs(v).max()
+        assert sqp._abs_diff_max(v, v[::-1].copy()) == abs(v - v[::-1]).max()
+        xl, xu = -np.abs(rng.normal(size=m)), np.abs(rng.normal(size=m))
+        trial = np.empty(m)
+        sqp._trial_point(v, v[::-1].copy(), 0.37, xl, xu, trial)
+        assert np.array_equal(trial, np.minimum(np.maximum(v + 0.37 * v[::-1], xl), xu))
         c = rng.normal(size=m) * 10.0 ** rng.uniform(-8, 4, m)
         cl = np.where(rng.random(m) < 0.3, -np.inf, rng.normal(size=m))
         cu = np.where(rng.random(m) < 0.3, np.inf, cl + np.abs(rng.normal(size=m)))
@@ -558,6 +564,13 @@ def test_loop_kernels_give_numpys_bits():
         iscale_u = 1.0 / (1.0 + np.minimum(np.abs(cu), 1e300))
         rel = max(float(np.maximum((cl - c) * iscale_l, (c - cu) * iscale_u).max()), 0.0)
         assert sqp._feasibility_kernel(cl, cu, iscale_l, iscale_u, c) == rel
+
+def test_the_largest_magnitude_kernels_propagate_nan_and_take_empty_arrays():
+    # as abs(a).max() does for NaN; 0 for no entries (the problem with m = 0)
+    a = np.array([1.0, np.nan, -3.0])
+    assert np.isnan(sqp._abs_max(a)) and np.isnan(sqp._abs_diff_max(a, np.zeros(3)))
+    assert sqp._abs_max(np.empty(0)) == 0.0
+
 
 def test_inconsistent_constraints_report_infeasible():
     # x0 >= 1 and x0 <= 0 cannot both hold: the QP is infeasible and the

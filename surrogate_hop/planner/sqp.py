@@ -620,14 +620,48 @@ def _optional_number(value, name, what, valid):
 # change.
 
 @njit(cache=True)
-def _jacobian_product(jd, out_index, in_index, vec, size):
+def _jacobian_product(jd, out_index, in_index, vec, out):
     """``out[out_index[k]] += jd[k] vec[in_index[k]]`` over the Jacobian's
-    entries, ``out`` of ``size`` zeros first: ``J p`` with (rows, cols),
-    ``J' v`` with (cols, rows)."""
-    out = np.zeros(size)
+    entries, ``out`` zeroed first: ``J p`` with (rows, cols), ``J' v`` with
+    (cols, rows). (Filled in place: an array returned by a kernel costs
+    about 0.5 us to hand back to Python.)"""
+    out[:] = 0.0
     for k in range(jd.size):
         out[out_index[k]] += jd[k] * vec[in_index[k]]
-    return out
+
+
+@njit(cache=True)
+def _abs_max(a):
+    """``abs(a).max()`` (0 if empty, NaN if any entry is), without
+    numpy's temporary and reduction wrapper: 0.2 us instead of 1.5."""
+    r = 0.0
+    for v in a:
+        v = abs(v)
+        if v > r or v != v:
+            r = v
+            if v != v:
+                break
+    return r
+
+
+@njit(cache=True)
+def _abs_diff_max(a, b):
+    """``abs(a - b).max()``, as :func:`_abs_max`."""
+    r = 0.0
+    for i in range(a.size):
+        v = abs(a[i] - b[i])
+        if v > r or v != v:
+            r = v
+            if v != v:
+                break
+    return r
+
+
+@njit(cache=True)
+def _trial_point(x, p, alpha, xl, xu, out):
+    """``out = min(max(x + alpha p, xl), xu)``, as numpy rounds it."""
+    for i in range(x.size):
+        out[i] = min(max(x[i] + alpha * p[i], xl[i]), xu[i])
 
 
 @njit(cache=True)
@@ -1108,11 +1142,15 @@ class SQPSolver:
 
     def _jt(self, jd, v):
         """``J' v`` from the Jacobian values, shape (n,)."""
-        return _jacobian_product(jd, self._jac_cols, self._jac_rows, v, self.n)
+        out = np.empty(self.n)
+        _jacobian_product(jd, self._jac_cols, self._jac_rows, v, out)
+        return out
 
     def _jp(self, jd, p):
         """``J p`` from the Jacobian values, shape (m,)."""
-        return _jacobian_product(jd, self._jac_rows, self._jac_cols, p, self.m)
+        out = np.empty(self.m)
+        _jacobian_product(jd, self._jac_rows, self._jac_cols, p, out)
+        return out
 
     def _violation_l1(self, c):
         """``sum_i max(0, cl_i - c_i, c_i - cu_i)``."""
@@ -1141,7 +1179,7 @@ class SQPSolver:
         On success the (stationarity, complementarity) pair is kept in
         ``self._passed`` for the result, so it is not computed twice.
         """
-        stat = float(abs(grad_lag).max())
+        stat = _abs_max(grad_lag)
         if stat > self.tol_opt or self._feasibility(c) > self.tol_feas:
             return False
         comp = self._complementarity(x, c, y)
@@ -1421,10 +1459,9 @@ class SQPSolver:
         decrease = ARMIJO_SLOPE * min(slope, 0.0)
         noise = MERIT_ROUNDOFF * (1.0 + abs(phi0))
         for _ in range(self.max_line_search):
-            xt = x + alpha * p
-            # The QP meets the bounds only to its tolerance; clip (min/max
-            # with out= is several times cheaper than np.clip here).
-            np.minimum(np.maximum(xt, xl, out=xt), xu, out=xt)
+            # The QP meets the bounds only to its tolerance; clip.
+            xt = np.empty(x.size)
+            _trial_point(x, p, alpha, xl, xu, xt)
             out = self._evaluate(xt)
             if out is None:                # left the model's domain: shrink hard
                 alpha *= BACKTRACK_MIN
@@ -1633,7 +1670,7 @@ class SQPSolver:
                     status = "converged"
                     break
                 viol_model = self._violation_l1(c + self._jp(jd, p))
-                if restoring and (float(abs(p).max()) <= tol_step or
+                if restoring and (_abs_max(p) <= tol_step or
                                   viol_model > (1.0 - RESTORATION_STATIONARY) * viol):
                     # The violation's linearisation is stationary (its
                     # gradient vanishes, say). A multi-start drops the
@@ -1645,7 +1682,7 @@ class SQPSolver:
                     stage = _HOLD
                     matrices = True
                     continue
-                if float(abs(p).max()) <= tol_step:
+                if _abs_max(p) <= tol_step:
                     y = yq
                     self._passed = None    # measures not computed: see below
                     status = ("converged" if self._feasibility(c) <= self.tol_feas
@@ -1660,7 +1697,7 @@ class SQPSolver:
                     status = "dominated"
                     break
                 mu_needed = ((1.0 + MERIT_MARGIN_REL)
-                             * (float(abs(yq_c).max()) if m else 0.0)
+                             * (_abs_max(yq_c) if m else 0.0)
                              + MERIT_MARGIN_ABS)
                 if viol > 0.0:
                     # Nocedal & Wright (18.36): a penalty large enough that
@@ -1723,7 +1760,7 @@ class SQPSolver:
                 jty_old = jty if qp_solved else self._jt(jd, y[:m])
                 self._bfgs_update(x_new - x, grad_lag_new - (g + jty_old))
             keep_newton_hessian = (not restoring and alpha == 1.0 and recoveries == 0
-                                   and float(abs(x_new - x).max()) <= HESSIAN_REUSE_STEP)
+                                   and _abs_diff_max(x_new, x) <= HESSIAN_REUSE_STEP)
             x, f, g, c, jd = x_new, f_new, g_new, c_new, jd_new
             # The linear model says (1 - alpha) p of this step remains.
             p_ws = (1.0 - alpha) * p
@@ -1741,7 +1778,7 @@ class SQPSolver:
         if status == "converged" and self._passed is not None:
             stat, comp = self._passed
         else:
-            stat = float(abs(g + self._jt(jd, y[:m]) + y[m:]).max())
+            stat = _abs_max(g + self._jt(jd, y[:m]) + y[m:])
             comp = self._complementarity(x, c, y)
         z = self._z
         z[:m] = c

@@ -1209,9 +1209,6 @@ class SQPSolver:
         violation (not grow it), so ``p = 0`` is feasible.
         """
         l, u = self._l, self._u
-        if matrices:
-            self._B.take(self._P_flat, out=self._Px)   # flat indices into B
-            self._Ax[self._jac_pos] = jd
         np.copyto(self._q, g)
         lc, uc = self._step_bounds(c, x)
         if hold:
@@ -1236,11 +1233,12 @@ class SQPSolver:
 
     def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True, p_feasible=None,
                        warm=True):
-        """Solve the QP in the data arrays (``_Px``, ``_Ax``, ``_q``, ``_l``,
-        ``_u``; ``P`` and ``jd`` the same matrices, dense and as Jacobian
-        values) from ``(p_ws, y_ws)``; returns ``(status, p, y)``, OSQP's
-        status value and copies of its pair. ``matrices=False``: ``P`` and
-        ``A`` are those of the last QP.
+        """Solve the QP with matrices ``P`` (dense) and ``jd`` (the Jacobian's
+        values) and the data arrays ``_q``, ``_l``, ``_u`` from ``(p_ws,
+        y_ws)``; returns ``(status, p, y)``, OSQP's status value and copies
+        of its pair. ``matrices=False``: ``P`` and ``A`` are those of the
+        last QP. OSQP's ``_Px`` and ``_Ax`` are filled from ``P`` and ``jd``
+        only when a QP reaches OSQP.
 
         With ``active_set_first``, the active-set solve (:mod:`.qpcheck`)
         is tried first on the active set of ``(p_ws, y_ws)``; if its result
@@ -1288,6 +1286,10 @@ class SQPSolver:
                 return _QP_PRIMAL_INFEASIBLE_STATUS, None, None
         self._n_osqp += 1
         if matrices or self._qp_stale:
+            # OSQP's copies of P and A are filled only here, where OSQP needs
+            # them (a stale pair is the last QP's, which P and jd still are)
+            P.take(self._P_flat, out=self._Px)   # flat indices into P
+            self._Ax[self._jac_pos] = jd
             qp.update(Px=self._Px, Ax=self._Ax, q=self._q, l=self._l, u=self._u)
             self._qp_stale = False
         else:
@@ -1374,8 +1376,6 @@ class SQPSolver:
         P = self._P_restore
         _restoration_qp(jd, self._jac_rows, self._jac_cols, self._eq_mask, RESTORATION_REG,
                         self._l, self._u, P, self._q)
-        P.take(self._P_flat, out=self._Px)
-        self._Ax[self._jac_pos] = jd
         # a restoration QP may have no active row, which makes osqp print
         # "Polishing not needed" (osqp/osqp#785); its step needs no polish
         # p = 0 satisfies every row left in this QP

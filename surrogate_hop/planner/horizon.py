@@ -429,7 +429,7 @@ class HorizonPlanner:
             nlp, solver = self.solver(N, terminal)
             nlp.set_problem(z0, view, target, regs.foothold_boxes(seq),
                             regs.clearances(seq, z0[0]))
-            w_start = np.clip(w_start, nlp.xl, nlp.xu)
+            w_start = np.minimum(np.maximum(w_start, nlp.xl), nlp.xu)   # (np.clip is slower)
             if not warm:
                 solver.reset_hessian()
             solver.max_iter, solver.abandon, solver.stall_iterations = (

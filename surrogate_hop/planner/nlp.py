@@ -433,6 +433,9 @@ class HorizonNLP:
         else:
             boxes = np.asarray(foothold_bounds, dtype=float)
             self.xl[XC::NV], self.xu[XC::NV] = boxes[:, 0], boxes[:, 1]
+        # the foothold boxes as the Hessian's kernel takes them (contiguous)
+        self._xc_lo = np.ascontiguousarray(self.xl[XC::NV])
+        self._xc_hi = np.ascontiguousarray(self.xu[XC::NV])
         if clearance is None:
             self.clear_x[:], self.clear_h[:] = 0.0, -np.inf
         else:
@@ -491,6 +494,5 @@ class HorizonNLP:
         _hessian_kernel(self.z0, W, self.S, HY, HG, np.asarray(y_c, dtype=float),
                         np.ascontiguousarray(self.J[:, 3, :]), float(self.Ym[:, 3].sum()),
                         self.clear_x, self.clear_h, self._pp[2], self._pp[3],
-                        np.ascontiguousarray(self.xl[XC::NV]),
-                        np.ascontiguousarray(self.xu[XC::NV]), self._gidx, self._hel, self.H)
+                        self._xc_lo, self._xc_hi, self._gidx, self._hel, self.H)
         return self.H

@@ -658,6 +658,19 @@ def _abs_diff_max(a, b):
 
 
 @njit(cache=True)
+def _step_bounds_kernel(cl, cu, xl, xu, c, x, l, u):
+    """``l = (cl - c, xl - x)``, ``u = (cu - c, xu - x)``: the QP's row
+    bounds for a step from ``x`` (as numpy's four subtractions round them)."""
+    m = c.size
+    for i in range(m):
+        l[i] = cl[i] - c[i]
+        u[i] = cu[i] - c[i]
+    for j in range(x.size):
+        l[m + j] = xl[j] - x[j]
+        u[m + j] = xu[j] - x[j]
+
+
+@njit(cache=True)
 def _trial_point(x, p, alpha, xl, xu, out):
     """``out = min(max(x + alpha p, xl), xu)``, as numpy rounds it."""
     for i in range(x.size):
@@ -1195,12 +1208,8 @@ class SQPSolver:
         returns the constraint rows' parts (views)."""
         m = self.m
         l, u = self._l, self._u
-        lc, uc = l[:m], u[:m]
-        np.subtract(self._cl, c, out=lc)
-        np.subtract(self._cu, c, out=uc)
-        np.subtract(self._xl, x, out=l[m:])
-        np.subtract(self._xu, x, out=u[m:])
-        return lc, uc
+        _step_bounds_kernel(self._cl, self._cu, self._xl, self._xu, c, x, l, u)
+        return l[:m], u[:m]
 
     def _solve_qp(self, g, c, jd, x, matrices, p_ws, y_ws, hold=False):
         """Load the QP at ``x`` into OSQP, solve it; (code, p, y).

@@ -67,18 +67,18 @@ QP_SETTINGS = {"eps_abs": 1e-5, "eps_rel": 1e-5}  # ADMM accuracy; polishing ref
 # and stairs:9 +6 %, stones:2 -2.7 %). 1e-2 and 1e-4 cut fewer ADMM
 # iterations (on nine runs, in a prototype: -21 % and -11 %, against -30 %).
 QP_COARSE_EPS = 1e-3
-# Before OSQP, each QP first tries the active-set solve on its warm start's
-# active set (sqp.py, active_set_first): on seeds 0-9, twice side by side
-# with the cores swapped, replan median -18 % and -10 %, ADMM iterations
-# -24 %, one run's MCOT moved (stones:3 -0.9 %). (The baseline's solves,
-# N about 15, keep plain OSQP: a dense active-set solve grows as n^3.)
-QP_ACTIVE_SET_FIRST = True
-# A QP that the warm start's active set does not solve goes to the dual
-# active-set method (sqp.py, dual_active_set; dualqp.py) before OSQP: on
-# seeds 0-9, twice, paired in one process, replan median -26 % and -24 %,
-# p99 -21 % and -18 %, SQP iterations -0.2 %; on the 450 terrains of seeds
-# 0-149 all arrive, mean MCOT 0.2606 against 0.2605, and no QP is left to
-# OSQP.
+# Every QP goes to the dual active-set method (sqp.py, dual_active_set;
+# dualqp.py) before OSQP, which solves only what that method cannot certify.
+# Against OSQP with the active-set solve on the warm start's active set
+# first (active_set_first, and the restoration QPs' primal method) and the
+# dual method after it: seeds 0-9 twice, paired in one process, replan
+# median -8.5 %, mean -7.6 %, SQP iterations +0.2 %; on the 450 terrains of
+# seeds 0-149 all arrive, the same mean MCOT, 5 runs moved by more than
+# 0.1 % (stairs:41 +8.1 %, stairs:101 -8.1 %). That combination had in turn
+# taken the replan median -26 % and -24 % (seeds 0-9 twice, paired) from
+# the warm active set and OSQP alone. On the 450 terrains no QP is left to
+# OSQP. (The baseline's solves, N about 15, keep plain OSQP.)
+QP_ACTIVE_SET_FIRST = False
 QP_DUAL_ACTIVE_SET = True
 # A start whose l1 violation exceeds this takes the restoration step first
 # (sqp.py, restore_first): at the starts of seeds 0-9 above 3, 70 % of the

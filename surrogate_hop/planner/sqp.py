@@ -64,8 +64,8 @@ One that still fails sends ADMM on from where it stopped, to the accuracy of
 ``osqp_settings``. (OSQP's own polish is no such test: it reports success
 whenever it improves on the ADMM residuals, which a wrong active set can
 do; taking its word at 1e-3 put feet in ditches on four of nine benchmark
-runs.) With ``active_set_first`` (the planner's setting too), the
-active-set solve is first tried on the active set of the QP's warm start,
+runs.) With ``active_set_first`` (the planner's setting until the dual
+method below replaced it), the active-set solve is first tried on the active set of the QP's warm start,
 that is the last QP's; if its result passes, OSQP is not called at all.
 Both the ordinary and the restoration QPs are solved this way. A
 restoration QP whose warm start fails then goes to the primal active-set
@@ -74,18 +74,20 @@ satisfies its rows: its Hessian ``J_V'J_V`` is nearly singular, and there
 the primal-dual steps cycle and ADMM crawls, while the primal method's
 iterates stay feasible and its objective never rises.
 
-With ``dual_active_set`` (the planner's setting), a QP that neither of
-those solves goes to the dual active-set method of Goldfarb and Idnani
-(:mod:`.dualqp`) before OSQP. It needs no start, finds the exact solution
-of the strictly convex QP (``B`` is positive definite) or proves the rows
-inconsistent, and its solution is kept only if it passes the same
-optimality test. OSQP then solves only what the dense methods cannot
-certify. On the planner's QPs (n = 8 N) the dual method takes about 30 us
-at N = 3, where OSQP's ADMM took 300-600 us; on the 450 benchmark
-terrains of seeds 0-149 no QP was left to OSQP (BENCHMARKS.md). Every
-inconsistency it reported on seeds 0-2 (56 QPs) was confirmed by OSQP at
-eps 1e-9; ten of them the planner's OSQP at 1e-5 had called solved, with
-rows violated by 3e-6 to 1e-3.
+With ``dual_active_set`` (the planner's setting), a QP that those do not
+solve (every QP, without ``active_set_first``) goes to the dual active-set
+method of Goldfarb and Idnani (:mod:`.dualqp`) before OSQP. It needs no
+start, finds the exact solution of the strictly convex QP (``B`` is
+positive definite; a restoration QP's Hessian is ``J_V'J_V`` plus a small
+multiple of the identity) or proves the rows inconsistent, and its
+solution is kept only if it passes the same optimality test. OSQP then
+solves only what the dense method cannot certify. On the planner's QPs
+(n = 8 N) the dual method takes about 30 us at N = 3, where OSQP's ADMM
+took 300-600 us; on the 450 benchmark terrains of seeds 0-149 no QP was
+left to OSQP (BENCHMARKS.md). Every inconsistency it reported on seeds
+0-2 (56 QPs, with the warm start's active set tried first) was confirmed
+by OSQP at eps 1e-9; ten of them the planner's OSQP at 1e-5 had called
+solved, with rows violated by 3e-6 to 1e-3.
 
 OSQP outcomes are handled as follows:
 
@@ -982,7 +984,6 @@ class SQPSolver:
         self.dual_verdicts = {DUAL_SOLVED: 0, DUAL_INFEASIBLE: 0, DUAL_FAILED: 0}
         self.primal_active_set_solves = 0   # ... of which by the primal method
         self._qp_stale = False   # OSQP's P and A lag behind the data arrays
-        self._foreign_duals = False   # the next QP's warm start is another solve's
         self._n_osqp = 0   # QPs that reached OSQP in this solve
         self.curvature_floor = globals()["CURVATURE_FLOOR"]
         if n < 1 or m < 0:
@@ -1225,9 +1226,7 @@ class SQPSolver:
             np.maximum(uc, 0.0, out=uc)
         # The pattern is frozen at setup: the data arrays must match it.
         assert self._Px.size == self.P_nnz and self._Ax.size == self.A_nnz
-        status, p, y = self._solve_qp_data(p_ws, y_ws, self._B, jd, matrices=matrices,
-                                           warm=not self._foreign_duals)
-        self._foreign_duals = False
+        status, p, y = self._solve_qp_data(p_ws, y_ws, self._B, jd, matrices=matrices)
         if status == _QP_MAX_ITER and not hold:
             # neither instance solved it: taken as inconsistent (see the
             # comment at ADAPTIVE_RHO_ITER)
@@ -1240,8 +1239,7 @@ class SQPSolver:
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
 
-    def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True, p_feasible=None,
-                       warm=True):
+    def _solve_qp_data(self, p_ws, y_ws, P, jd, polish=True, matrices=True, p_feasible=None):
         """Solve the QP with matrices ``P`` (dense) and ``jd`` (the Jacobian's
         values) and the data arrays ``_q``, ``_l``, ``_u`` from ``(p_ws,
         y_ws)``; returns ``(status, p, y)``, OSQP's status value and copies
@@ -1265,15 +1263,9 @@ class SQPSolver:
         (:data:`PRIMAL_ACTIVE_SET_ITER`) before OSQP. With
         ``dual_active_set``, the dual method comes next, before OSQP; its
         proof of inconsistency returns OSQP's primal-infeasible status.
-        ``warm=False`` (with ``dual_active_set``): the warm start's active
-        set is not tried. A solve's first ordinary QP without ``y0`` gets
-        this: its warm start carries another solve's multipliers, whose
-        active set failed on 86 % of such QPs (seeds 0-9). Skipping that try
-        took the replan median -4.4 % and mean -2.7 % (seeds 0-9 twice,
-        paired in one process), SQP iterations +0.1 %, the same mean MCOT.
         """
         qp = self.qp
-        if self.active_set_first and (warm or not self.dual_active_set):
+        if self.active_set_first:
             solution = self._active_set_solve(P, jd, p_ws, y_ws)
             if solution is None and p_feasible is not None:
                 solution = self._primal_active_set_solve(P, jd, p_feasible, y_ws)
@@ -1593,7 +1585,6 @@ class SQPSolver:
         self._n_eval = 0
         self._n_qp_iter = 0
         self._n_osqp = 0
-        self._foreign_duals = y0 is None
         self._passed = None
 
         f, g, c, jd = self._evaluate(x, at_start=True)

@@ -1569,7 +1569,7 @@ class SQPSolver:
         x = np.array(x0, dtype=float).reshape(-1)
         if x.size != n or not math.isfinite(float(x.dot(x))):
             raise SurrogateHopError(f"x0 must be {n} finite numbers")
-        np.clip(x, self._xl, self._xu, out=x)
+        np.minimum(np.maximum(x, self._xl, out=x), self._xu, out=x)   # (np.clip is slower)
         if y0 is None:
             y = np.zeros(m + n)
             y_ws = self._y_last

@@ -309,7 +309,7 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
             "kernels = (qpcheck.active_set_solve, qpcheck.primal_active_set_solve,"
             " sqp._restoration_qp, stepmap.touchdown_on_blocks, regions._cold_start,"
             " sqp._jacobian_product, sqp._violation_kernel, sqp._feasibility_kernel,"
-            " sqp._abs_max, sqp._abs_diff_max, sqp._trial_point,"
+            " sqp._abs_max, sqp._trial_point, sqp._step_bounds_kernel,"
             " dualqp.dual_active_set_solve, nlp._same_point)\n"
             "model = make_model('surrogate')\n"
             "warm_up(model)\n"

@@ -549,7 +549,6 @@ def test_loop_kernels_give_numpys_bits():
         J[rows, cols] = jd
         np.testing.assert_allclose(jtv, J.T @ v, rtol=1e-12, atol=1e-12 * np.abs(J).max())
         assert sqp._abs_max(v) == abs(v).max()
-        assert sqp._abs_diff_max(v, v[::-1].copy()) == abs(v - v[::-1]).max()
         xl, xu = -np.abs(rng.normal(size=m)), np.abs(rng.normal(size=m))
         trial = np.empty(m)
         sqp._trial_point(v, v[::-1].copy(), 0.37, xl, xu, trial)
@@ -568,7 +567,7 @@ def test_loop_kernels_give_numpys_bits():
 def test_the_largest_magnitude_kernels_propagate_nan_and_take_empty_arrays():
     # as abs(a).max() does for NaN; 0 for no entries (the problem with m = 0)
     a = np.array([1.0, np.nan, -3.0])
-    assert np.isnan(sqp._abs_max(a)) and np.isnan(sqp._abs_diff_max(a, np.zeros(3)))
+    assert np.isnan(sqp._abs_max(a))
     assert sqp._abs_max(np.empty(0)) == 0.0
 
 

@@ -647,19 +647,6 @@ def _abs_max(a):
 
 
 @njit(cache=True)
-def _abs_diff_max(a, b):
-    """``abs(a - b).max()``, as :func:`_abs_max`."""
-    r = 0.0
-    for i in range(a.size):
-        v = abs(a[i] - b[i])
-        if v > r or v != v:
-            r = v
-            if v != v:
-                break
-    return r
-
-
-@njit(cache=True)
 def _step_bounds_kernel(cl, cu, xl, xu, c, x, l, u):
     """``l = (cl - c, xl - x)``, ``u = (cu - c, xu - x)``: the QP's row
     bounds for a step from ``x`` (as numpy's four subtractions round them)."""
@@ -1760,7 +1747,7 @@ class SQPSolver:
                 jty_old = jty if qp_solved else self._jt(jd, y[:m])
                 self._bfgs_update(x_new - x, grad_lag_new - (g + jty_old))
             keep_newton_hessian = (not restoring and alpha == 1.0 and recoveries == 0
-                                   and _abs_diff_max(x_new, x) <= HESSIAN_REUSE_STEP)
+                                   and _abs_max(x_new - x) <= HESSIAN_REUSE_STEP)
             x, f, g, c, jd = x_new, f_new, g_new, c_new, jd_new
             # The linear model says (1 - alpha) p of this step remains.
             p_ws = (1.0 - alpha) * p

@@ -2,7 +2,10 @@
 
 - ``nlp.py``       the NLP for fixed N: variables, constraint pieces, cost,
                    derivatives, stacked into one SQP problem;
-- ``sqp.py``       SQP on OSQP (fixed sparsity, warm starts, l1 merit);
+- ``sqp.py``       the SQP method (Newton Hessian, l1 merit, warm starts);
+- ``dualqp.py``    its QPs by the Goldfarb-Idnani dual active-set method;
+- ``qpcheck.py``   the QP optimality test, and the active-set solves that
+                   finish OSQP's fallback solves;
 - ``regions.py``   the multi-start over safe-region sequences;
 - ``horizon.py``   one replan: every N, every start, cheapest wins;
 - ``check.py``     the exact-map check (and repair) of the step to execute;

@@ -1,10 +1,11 @@
-r"""Sequential quadratic programming on OSQP, for the receding-horizon planner.
+r"""Sequential quadratic programming for the receding-horizon planner.
 
 The planner solves the same small nonlinear program hundreds of times a
 second, each time from the previous solution.  This module is a lean SQP
-method for that use: a dense quasi-Newton Hessian (n is 10 to 110), one OSQP
-instance per problem whose sparsity never changes, and an l1 merit line
-search.
+method for that use: a dense Newton or quasi-Newton Hessian (n is 10 to
+110), QPs solved by dense active-set methods (:mod:`.dualqp`,
+:mod:`.qpcheck`) with one OSQP instance per problem, whose sparsity never
+changes, for what they cannot certify, and an l1 merit line search.
 
 Problem
 -------

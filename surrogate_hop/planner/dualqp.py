@@ -173,6 +173,20 @@ def dual_active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, tol, max_changes,
         for i in range(j + 1):
             x[i] -= T[j, i] * w[j]
 
+    # the rows' nonzeros (by row) and lengths, for the search for violated rows
+    row_start = np.zeros(m + 1, dtype=np.int64)
+    row_col = np.empty(m * n, dtype=np.int64)
+    row_val = np.empty(m * n)
+    row_norm = np.zeros(m)
+    k = 0
+    for i in range(m):
+        for j in range(n):
+            if J[i, j] != 0.0:
+                row_col[k], row_val[k] = j, J[i, j]
+                row_norm[i] += J[i, j] * J[i, j]
+                k += 1
+        row_start[i + 1] = k
+        row_norm[i] = math.sqrt(row_norm[i])
     R = np.zeros((n, n))
     active = np.empty(n, dtype=np.int64)   # the active rows, in order
     sign = np.empty(n)                     # +1: l <= a'p held, -1: a'p <= u
@@ -212,11 +226,9 @@ def dual_active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, tol, max_changes,
                 a = x[i - m] if i >= m else 0.0
                 norm = 1.0
                 if i < m:
-                    norm = 0.0
-                    for j in range(n):
-                        a += J[i, j] * x[j]
-                        norm += J[i, j] * J[i, j]
-                    norm = math.sqrt(norm)
+                    for k in range(row_start[i], row_start[i + 1]):
+                        a += row_val[k] * x[row_col[k]]
+                    norm = row_norm[i]
                     if norm == 0.0:
                         # an empty row: violated, no step can mend it
                         if (l[i] > VIOLATION_SHARE * tol * (1.0 + abs(l[i]))

@@ -11,11 +11,12 @@ themselves cost a little, so the replan times here run a little above
 `bench/planner.py`'s; the iteration and QP counts are the same.
 
 A QP is solved by the first of these that works (`sqp.py`, module
-docstring): the active-set solve on its warm start's active set; for a
-restoration QP, the primal active-set method from p = 0; the dual
-active-set method (Goldfarb-Idnani, `dualqp.py`), which may also prove it
-inconsistent; OSQP's ADMM to 1e-3, then the active-set solve from ADMM's
-point; ADMM on to 1e-5.
+docstring): with `active_set_first` (not the planner's setting now), the
+active-set solve on its warm start's active set and, for a restoration
+QP, the primal active-set method from p = 0; the dual active-set method
+(Goldfarb-Idnani, `dualqp.py`), which may also prove it inconsistent;
+OSQP's ADMM to 1e-3, then the active-set solve from ADMM's point; ADMM on
+to 1e-5.
 
     python bench/replan_time.py [--seeds 0 1 2 3 4 5 6 7 8 9] [--kinds stones stairs mixed]
 """

@@ -530,10 +530,11 @@ def test_restoration_qp_kernel_matches_its_definition():
 
 
 def test_loop_kernels_give_numpys_bits():
-    """J'v, J p, the l1 violation and the relative feasibility, each a numba
-    kernel, against numpy: the same bits, so the kernels leave the iterates
-    as they were (the violation's sum is numpy's pairwise summation, whose
-    blocks change at 8 and 128 entries)."""
+    """J'v, J p, the l1 violation, the relative feasibility, the largest
+    magnitude, the line search's trial point and the QP's row bounds, each
+    a numba kernel, against numpy: the same bits, so the kernels leave the
+    iterates as they were (the violation's sum is numpy's pairwise
+    summation, whose blocks change at 8 and 128 entries)."""
     rng = np.random.default_rng(3)
     for m in (1, 7, 8, 9, 34, 127, 128, 129, 300):
         n = 16
@@ -563,6 +564,11 @@ def test_loop_kernels_give_numpys_bits():
         iscale_u = 1.0 / (1.0 + np.minimum(np.abs(cu), 1e300))
         rel = max(float(np.maximum((cl - c) * iscale_l, (c - cu) * iscale_u).max()), 0.0)
         assert sqp._feasibility_kernel(cl, cu, iscale_l, iscale_u, c) == rel
+        bl, bu = -np.abs(rng.normal(size=n)), np.abs(rng.normal(size=n))
+        l, u = np.empty(m + n), np.empty(m + n)
+        sqp._step_bounds_kernel(cl, cu, bl, bu, c, p, l, u)
+        assert np.array_equal(l, np.concatenate((cl - c, bl - p), dtype=float))
+        assert np.array_equal(u, np.concatenate((cu - c, bu - p), dtype=float))
 
 def test_the_largest_magnitude_kernels_propagate_nan_and_take_empty_arrays():
     # as abs(a).max() does for NaN; 0 for no entries (the problem with m = 0)

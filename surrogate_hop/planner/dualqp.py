@@ -46,9 +46,10 @@ SOLVED = 1
 INFEASIBLE = -1
 FAILED = 0
 
-# A constraint's normal whose part outside the active normals' span is below
-# this, relative to its whole length (both in the metric of P^{-1}), is taken
-# as dependent on them.
+# A constraint's normal is taken as dependent on the active normals when the
+# squared length of its part outside their span is below this fraction of
+# its own squared length (both in the metric of P^{-1}): a length ratio of
+# 1e-6.
 DEPENDENT = 1e-12
 # A row is taken as violated beyond this fraction of the optimality test's
 # tolerance, so the result passes the test's feasibility part.

@@ -86,12 +86,11 @@ def _stats(a):
 
 def new_counters():
     """A run's work counters, all zero: SQP solves (starts), SQP and OSQP
-    (ADMM) iterations, QPs that reached OSQP, exact checks that needed a repair, steps taken from a
-    candidate other than the cheapest, replans with no feasible plan, and
-    exact-map steps spent planning and checking."""
+    (ADMM) iterations, QPs that reached OSQP, exact checks that needed a
+    repair, steps taken from a candidate other than the cheapest, replans
+    with no feasible plan, and exact-map steps spent planning and checking."""
     return {"solves": 0, "sqp_iterations": 0, "admm_iterations": 0, "osqp_solves": 0,
-            "repairs": 0,
-            "fallbacks": 0, "infeasible_plans": 0,
+            "repairs": 0, "fallbacks": 0, "infeasible_plans": 0,
             "exact_evaluations_planning": 0, "exact_evaluations_check": 0}
 
 

@@ -66,8 +66,9 @@ One that still fails sends ADMM on from where it stopped, to the accuracy of
 whenever it improves on the ADMM residuals, which a wrong active set can
 do; taking its word at 1e-3 put feet in ditches on four of nine benchmark
 runs.) With ``active_set_first`` (the planner's setting until the dual
-method below replaced it), the active-set solve is first tried on the active set of the QP's warm start,
-that is the last QP's; if its result passes, OSQP is not called at all.
+method below replaced it), the active-set solve is first tried on the
+active set of the QP's warm start, that is the last QP's; if its result
+passes, OSQP is not called at all.
 Both the ordinary and the restoration QPs are solved this way. A
 restoration QP whose warm start fails then goes to the primal active-set
 method (``qpcheck.primal_active_set_solve``) from ``p = 0``, which
@@ -229,9 +230,10 @@ Counting
 ``iterations`` is the number of SQP iterations (each builds one QP model; a
 recovery re-solve counts in ``qp_iterations`` but not as a new iteration),
 ``qp_iterations`` the total of OSQP's ADMM iterations, ``osqp_solves`` the
-QPs that reached OSQP (the dense methods above left them) and ``evaluations`` the
-exact number of ``problem.evaluate`` calls (one at the start point plus one
-per line-search trial; the accepted trial's derivatives are reused).
+QPs that reached OSQP (the dense methods above left them) and
+``evaluations`` the exact number of ``problem.evaluate`` calls (one at the
+start point plus one per line-search trial; the accepted trial's
+derivatives are reused).
 """
 from __future__ import annotations
 
@@ -1201,7 +1203,8 @@ class SQPSolver:
         return l[:m], u[:m]
 
     def _solve_qp(self, g, c, jd, x, matrices, p_ws, y_ws, hold=False):
-        """Load the QP at ``x`` into OSQP, solve it; (code, p, y).
+        """Set up the QP at ``x`` and solve it (:meth:`_solve_qp_data`);
+        (code, p, y).
 
         ``hold``: the violated rows' linearisations may keep their current
         violation (not grow it), so ``p = 0`` is feasible.

@@ -40,7 +40,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .qpcheck import _dense, _kkt_holds
+from .qpcheck import _dense, _kkt_holds, _row_value
 
 SOLVED = 1
 INFEASIBLE = -1
@@ -214,11 +214,7 @@ def dual_active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, tol, max_changes,
             else:
                 pick = eq_next
                 eq_next += 1
-                a = 0.0
-                _normal(J, pick, 1.0, normal)
-                for j in range(n):
-                    a += normal[j] * x[j]
-                pick_sign = 1.0 if a <= l[pick] else -1.0
+                pick_sign = 1.0 if _row_value(J, x, pick) <= l[pick] else -1.0
         if equalities_done:
             worst = 0.0
             for i in range(m + n):

@@ -164,17 +164,45 @@ def second_difference(f, S, h):
 
 
 def test_sampling_hessians_match_second_differences_of_the_values(shipped):
-    """The planner's Newton Hessians: the kernel differences the analytic
-    Jacobian; the reference differences the values twice."""
-    S = dataset.inputs_to_sampling(domain_rows(shipped, 40, 6, near_faces=True))
-    HY, HG = shipped.sampling_hessians(S, 1e-5)
-    np.testing.assert_array_equal(HY, np.swapaxes(HY, -1, -2))
+    """The planner's Newton Hessians (analytic) against values differenced
+    twice, on rows in the blending bands, where the cells' weights vary."""
+    S = np.ascontiguousarray(dataset.inputs_to_sampling(
+        domain_rows(shipped, 40, 6, near_faces=True)))
+    HY, HG = shipped.sampling_hessians(S)
+    np.testing.assert_allclose(HY, np.swapaxes(HY, -1, -2), rtol=0, atol=1e-12)
     f_y = lambda S_: shipped.evaluate_sampling(S_)[0]
     f_g = lambda S_: shipped.evaluate_sampling(S_)[2]
     for H, f in ((HY, f_y), (HG, f_g)):
         ref = second_difference(f, S, 1e-4)    # truncation ~1e-8, rounding ~1e-8
         np.testing.assert_array_less(np.abs(H - ref), 1e-4 * (1 + np.abs(ref)))
     assert np.abs(HY).max() > 1.0               # the map is curved: the test can fail
+
+
+def band_edge_distance(model, S):
+    """Each row's distance to the nearest edge of a blending band, where the
+    weights' second derivative jumps (the smoothstep is C^1 only)."""
+    d = np.full(S.shape[0], np.inf)
+    for j in range(5):
+        e, b = model.edges[j], model.blend[j]
+        for k in range(1, e.size - 1):
+            if b[k] > 0:
+                for side in (-1.0, 1.0):
+                    d = np.minimum(d, np.abs(S[:, j] - (e[k] + side * b[k])))
+    return d
+
+
+def test_sampling_hessians_match_differences_of_the_analytic_jacobian(shipped):
+    """Tighter: central differences (step 1e-6) of the analytic Jacobian, on
+    rows in the bands and inside cells, away from the bands' edges."""
+    S = np.concatenate([dataset.inputs_to_sampling(domain_rows(shipped, 200, 7)),
+                        dataset.inputs_to_sampling(domain_rows(shipped, 200, 8, near_faces=True))])
+    S = np.ascontiguousarray(S[band_edge_distance(shipped, S) > 1e-4])
+    assert S.shape[0] > 300
+    HY, HG = shipped.sampling_hessians(S)
+    for H, col in ((HY, 1), (HG, 3)):
+        ref = central_difference(lambda S_: shipped.evaluate_sampling(S_)[col], S, 1e-6)
+        # ref[:, t, j, k] = d/dS_k of J[:, t, j]
+        np.testing.assert_array_less(np.abs(H - ref), 1e-6 * (1 + np.abs(ref)))
 
 
 def test_evaluate_paths_agree(shipped):

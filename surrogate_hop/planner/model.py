@@ -20,7 +20,6 @@ from .. import exact
 from ..exact import stepmap as _sm
 
 FD_STEP = 1e-6  # central-difference step; the map is accurate to ~1e-13
-HESSIAN_FD_STEP = 1e-5        # on the surrogate's analytic Jacobian
 EXACT_HESSIAN_FD_STEP = 1e-4  # second differences of the exact map (noise 1e-13 / h^2)
 DEFAULT_MARGINS = (0.1, 0.1, 0.1)  # used by the exact model when no surrogate gives them
 
@@ -41,9 +40,9 @@ class SurrogateModel:
         self.surrogate.evaluate_sampling_into(S, Y, J, G, JG)
 
     def hessians(self, Q):
-        """Second derivatives in S of Y and G, (n,4,5,5) and (n,3,5,5), by
-        central differences of the analytic Jacobian (one kernel call)."""
-        return self.surrogate.sampling_hessians(Q, HESSIAN_FD_STEP)
+        """Second derivatives in S of Y and G, (n,4,5,5) and (n,3,5,5),
+        analytic (one kernel call)."""
+        return self.surrogate.sampling_hessians(Q)
 
 
 class ExactModel:

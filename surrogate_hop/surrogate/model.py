@@ -80,6 +80,57 @@ N_FPAR = 5
 # ---------------------------------------------------------------------------
 # Kernels
 
+@njit(cache=True, inline="always")
+def _cell_weights(s, ncell, edges, blend, cnt, idx, w, dw, d2w):
+    """The cells that a point s of sampling coordinates blends, per coordinate.
+
+    Along coordinate j, ``cnt[j]`` (1 or 2) cells ``idx[j, :cnt[j]]`` with
+    partition-of-unity weights ``w[j]`` and their first and second
+    derivatives in s_j, ``dw[j]``, ``d2w[j]``: 1 inside a cell; across the
+    band of half-width h about a face, 1 - t and t with the smoothstep
+    t = 3r^2 - 2r^3 of r = (s_j - (face - h)) / 2h. Returns the number of
+    cells blended, the product of the counts.
+    """
+    ncomb = 1
+    for j in range(5):
+        K = ncell[j]
+        x = s[j]
+        k = 0
+        while k < K - 1 and x >= edges[j, k + 1]:
+            k += 1
+        cnt[j] = 1
+        idx[j, 0] = k
+        w[j, 0] = 1.0
+        dw[j, 0] = 0.0
+        d2w[j, 0] = 0.0
+        lo_cell = -1
+        r = 0.0
+        h = blend[j, k + 1]
+        if k < K - 1 and h > 0.0 and x > edges[j, k + 1] - h:
+            lo_cell = k
+            r = (x - (edges[j, k + 1] - h)) / (2.0 * h)
+        else:
+            h = blend[j, k]
+            if k > 0 and h > 0.0 and x < edges[j, k] + h:
+                lo_cell = k - 1
+                r = (x - (edges[j, k] - h)) / (2.0 * h)
+        if lo_cell >= 0:
+            t = r * r * (3.0 - 2.0 * r)
+            dt = 6.0 * r * (1.0 - r) / (2.0 * h)
+            d2t = (6.0 - 12.0 * r) / (4.0 * h * h)
+            cnt[j] = 2
+            idx[j, 0] = lo_cell
+            idx[j, 1] = lo_cell + 1
+            w[j, 0] = 1.0 - t
+            w[j, 1] = t
+            dw[j, 0] = -dt
+            dw[j, 1] = dt
+            d2w[j, 0] = -d2t
+            d2w[j, 1] = d2t
+        ncomb *= cnt[j]
+    return ncomb
+
+
 @njit(cache=True, fastmath=FASTMATH)
 def evaluate_kernel(Q, Y, J, G, JG, A, itab, geom, fpar, want_jac, sampling):
     """Surrogate outputs, margins and (with ``want_jac``) Jacobians of rows Q.
@@ -126,6 +177,7 @@ def evaluate_kernel(Q, Y, J, G, JG, A, itab, geom, fpar, want_jac, sampling):
     idx = np.empty((5, 2), dtype=np.int64)
     w = np.empty((5, 2))
     dw = np.empty((5, 2))
+    d2w = np.empty((5, 2))
     T = np.empty(N_TARGET)
     dT = np.empty((N_TARGET, 5))
     z = np.empty(5)
@@ -171,40 +223,7 @@ def evaluate_kernel(Q, Y, J, G, JG, A, itab, geom, fpar, want_jac, sampling):
         s[3] = Pb
         s[4] = Pt
 
-        # 1D cells and partition-of-unity weights along each coordinate
-        ncomb = 1
-        for j in range(5):
-            K = ncell[j]
-            x = s[j]
-            k = 0
-            while k < K - 1 and x >= edges[j, k + 1]:
-                k += 1
-            cnt[j] = 1
-            idx[j, 0] = k
-            w[j, 0] = 1.0
-            dw[j, 0] = 0.0
-            lo_cell = -1
-            r = 0.0
-            h = blend[j, k + 1]
-            if k < K - 1 and h > 0.0 and x > edges[j, k + 1] - h:
-                lo_cell = k
-                r = (x - (edges[j, k + 1] - h)) / (2.0 * h)
-            else:
-                h = blend[j, k]
-                if k > 0 and h > 0.0 and x < edges[j, k] + h:
-                    lo_cell = k - 1
-                    r = (x - (edges[j, k] - h)) / (2.0 * h)
-            if lo_cell >= 0:
-                t = r * r * (3.0 - 2.0 * r)
-                dt = 6.0 * r * (1.0 - r) / (2.0 * h)
-                cnt[j] = 2
-                idx[j, 0] = lo_cell
-                idx[j, 1] = lo_cell + 1
-                w[j, 0] = 1.0 - t
-                w[j, 1] = t
-                dw[j, 0] = -dt
-                dw[j, 1] = dt
-            ncomb *= cnt[j]
+        ncomb = _cell_weights(s, ncell, edges, blend, cnt, idx, w, dw, d2w)
 
         for t in range(N_TARGET):
             T[t] = 0.0
@@ -338,40 +357,174 @@ def evaluate_kernel_parallel(Q, Y, J, G, JG, A, itab, geom, fpar, want_jac, samp
                         want_jac, sampling)
 
 
-@njit(cache=True)
-def sampling_hessians_kernel(S, h, A, itab, geom, fpar):
-    """Second derivatives in the sampling coordinates S of the targets and
-    margins, (n, 4, 5, 5) and (n, 3, 5, 5), by central differences of step
-    ``h`` of the analytic Jacobian (one kernel call on the 10 n shifted
-    rows), symmetrised."""
-    n = S.shape[0]
-    Qs = np.empty((10 * n, 5))
-    for k in range(5):
-        for i in range(n):
+@njit(cache=True, fastmath=FASTMATH)
+def sampling_hessians_kernel(S, HY, HG, A, A2, itab, geom, fpar):
+    """Second derivatives in the sampling coordinates S of the step outputs
+    and the margins, into HY (n, 4, 5, 5) and HG (n, 3, 5, 5); analytic.
+
+    Per blended cell, the product rule on W P (W the cells' weight product,
+    P a target's polynomial): d2(W P) = P d2W + dW dP' + dP dW' + W d2P;
+    then the chain rule through the closed-form outputs of the module
+    docstring. A2 (n_cells, 15 N_TARGET, n_d2terms): per cell, row 15 t + p
+    the coefficients of d2 target_t / dz_j dz_k on the monomials of degree
+    < d - 1, p enumerating the pairs j <= k in order. The other tables are
+    :func:`evaluate_kernel`'s.
+    """
+    m = np.empty(A.shape[2])
+    s = np.empty(5)
+    cnt = np.empty(5, dtype=np.int64)
+    idx = np.empty((5, 2), dtype=np.int64)
+    w = np.empty((5, 2))
+    dw = np.empty((5, 2))
+    d2w = np.empty((5, 2))
+    z = np.empty(5)
+    ih = np.empty(5)
+    wj = np.empty(5)     # the chosen cells' weights, derivatives, second derivatives
+    dwj = np.empty(5)
+    d2wj = np.empty(5)
+    gW = np.empty(5)     # d W / d s
+    HW = np.empty((5, 5))
+    val = np.empty(N_TARGET)
+    gP = np.empty((N_TARGET, 5))
+    T = np.empty(N_TARGET)
+    dT = np.empty((N_TARGET, 5))
+    HT = np.empty((N_TARGET, 5, 5))
+    n_terms = A.shape[2]
+    n_d2terms = A2.shape[2]
+    parent = itab[0]
+    var = itab[1]
+    ncell = itab[2, 0:5]
+    strides = itab[2, 5:10]
+    n_dterms = itab[2, 10]
+    edges = geom[0]
+    blend = geom[1]
+    center = geom[2]
+    half = geom[3]
+    beta = fpar[P_BETA]
+    for row in range(S.shape[0]):
+        xd = S[row, 0]
+        v = S[row, 1]
+        th = S[row, 2]
+        Pb = S[row, 3]
+        Pt = S[row, 4]
+        for j in range(5):
+            s[j] = S[row, j]
+        ncomb = _cell_weights(s, ncell, edges, blend, cnt, idx, w, dw, d2w)
+        T[:] = 0.0
+        dT[:] = 0.0
+        HT[:] = 0.0
+        for comb in range(ncomb):
+            code = comb
+            cell = 0
             for j in range(5):
-                Qs[2 * k * n + i, j] = S[i, j]
-                Qs[(2 * k + 1) * n + i, j] = S[i, j]
-            Qs[2 * k * n + i, k] += h
-            Qs[(2 * k + 1) * n + i, k] -= h
-    Y = np.empty((10 * n, N_TARGET))
-    J = np.empty((10 * n, N_TARGET, 5))
-    G = np.empty((10 * n, N_MARGIN))
-    JG = np.empty((10 * n, N_MARGIN, 5))
-    evaluate_kernel(Qs, Y, J, G, JG, A, itab, geom, fpar, True, True)
-    HY = np.empty((n, N_TARGET, 5, 5))
-    HG = np.empty((n, N_MARGIN, 5, 5))
-    for i in range(n):
-        for a in range(5):
-            for b in range(5):
-                p, m = 2 * b * n + i, (2 * b + 1) * n + i
-                pt, mt = 2 * a * n + i, (2 * a + 1) * n + i
-                for t in range(N_TARGET):
-                    HY[i, t, a, b] = 0.25 * ((J[p, t, a] - J[m, t, a])
-                                             + (J[pt, t, b] - J[mt, t, b])) / h
-                for t in range(N_MARGIN):
-                    HG[i, t, a, b] = 0.25 * ((JG[p, t, a] - JG[m, t, a])
-                                             + (JG[pt, t, b] - JG[mt, t, b])) / h
-    return HY, HG
+                b = 0
+                if cnt[j] == 2:
+                    b = code & 1
+                    code >>= 1
+                kj = idx[j, b]
+                cell += strides[j] * kj
+                ih[j] = 1.0 / half[j, kj]
+                z[j] = (s[j] - center[j, kj]) * ih[j]
+                wj[j] = w[j, b]
+                dwj[j] = dw[j, b]
+                d2wj[j] = d2w[j, b]
+            # W and its derivatives: products of the 1D weights, one factor
+            # differentiated (or two)
+            W = 1.0
+            for j in range(5):
+                W *= wj[j]
+            for j in range(5):
+                g = dwj[j]
+                hjj = d2wj[j]
+                for i in range(5):
+                    if i != j:
+                        g *= wj[i]
+                        hjj *= wj[i]
+                gW[j] = g
+                HW[j, j] = hjj
+                for k in range(j + 1, 5):
+                    hjk = dwj[j] * dwj[k]
+                    for i in range(5):
+                        if i != j and i != k:
+                            hjk *= wj[i]
+                    HW[j, k] = hjk
+                    HW[k, j] = hjk
+            m[0] = 1.0
+            for i in range(1, n_terms):
+                m[i] = m[parent[i]] * z[var[i]]
+            for t in range(N_TARGET):
+                acc = 0.0
+                for i in range(n_terms):
+                    acc += A[cell, t, i] * m[i]
+                val[t] = acc
+                for j in range(5):
+                    r = N_TARGET + 5 * t + j
+                    acc = 0.0
+                    for i in range(n_dterms):
+                        acc += A[cell, r, i] * m[i]
+                    gP[t, j] = acc * ih[j]
+            for t in range(N_TARGET):
+                T[t] += W * val[t]
+                for j in range(5):
+                    dT[t, j] += gW[j] * val[t] + W * gP[t, j]
+                p = 0
+                for j in range(5):
+                    for k in range(j, 5):
+                        acc = 0.0
+                        for i in range(n_d2terms):
+                            acc += A2[cell, 15 * t + p, i] * m[i]
+                        p += 1
+                        hv = (HW[j, k] * val[t] + gW[j] * gP[t, k] + gW[k] * gP[t, j]
+                              + W * acc * ih[j] * ih[k])
+                        HT[t, j, k] += hv
+        for t in range(N_TARGET):
+            for j in range(5):
+                for k in range(j + 1, 5):
+                    HT[t, k, j] = HT[t, j, k]
+
+        # the chain rule through the outputs (module docstring):
+        # dx = xd v + sin(theta) - sin(q_to) + xd_to yd_to, xd_next = xd_to,
+        # y_rel_next = xd^2/2 + cos(theta) + v^2/2 + (Pt - Pb) delta - xd_to^2/2,
+        # E = (Pb + Pt) delta + beta delta^2, and the margins of xd_to, yd_to
+        # and ld_to = -xd_to sin(q_to) + yd_to cos(q_to)
+        xt = T[1]
+        yt = T[2]
+        de = T[3]
+        cq = np.cos(T[0])
+        sq = np.sin(T[0])
+        cf = Pb + Pt + 2.0 * beta * de
+        for j in range(5):
+            gq, gx, gy, gd = dT[0, j], dT[1, j], dT[2, j], dT[3, j]
+            for k in range(5):
+                hq, hx, hy, hd = HT[0, j, k], HT[1, j, k], HT[2, j, k], HT[3, j, k]
+                kq, kx, ky, kd = dT[0, k], dT[1, k], dT[2, k], dT[3, k]
+                HY[row, 0, j, k] = (-cq * hq + sq * gq * kq + xt * hy + yt * hx
+                                    + gx * ky + gy * kx)
+                HY[row, 1, j, k] = hx
+                HY[row, 2, j, k] = (Pt - Pb) * hd - xt * hx - gx * kx
+                HY[row, 3, j, k] = cf * hd + 2.0 * beta * gd * kd
+                HG[row, 0, j, k] = hx
+                HG[row, 1, j, k] = hy
+                HG[row, 2, j, k] = (-sq * hx + cq * hy - (xt * cq + yt * sq) * hq
+                                    + (xt * sq - yt * cq) * gq * kq
+                                    - cq * (gq * kx + gx * kq) - sq * (gq * ky + gy * kq))
+        # the explicit terms: d2(xd v), d2 sin(theta), and the forces' products
+        HY[row, 0, 0, 1] += 1.0
+        HY[row, 0, 1, 0] += 1.0
+        HY[row, 0, 2, 2] -= np.sin(th)
+        HY[row, 2, 0, 0] += 1.0
+        HY[row, 2, 1, 1] += 1.0
+        HY[row, 2, 2, 2] -= np.cos(th)
+        for k in range(5):
+            gd = dT[3, k]
+            HY[row, 2, 4, k] += gd
+            HY[row, 2, k, 4] += gd
+            HY[row, 2, 3, k] -= gd
+            HY[row, 2, k, 3] -= gd
+            HY[row, 3, 3, k] += gd
+            HY[row, 3, k, 3] += gd
+            HY[row, 3, 4, k] += gd
+            HY[row, 3, k, 4] += gd
 
 
 # ---------------------------------------------------------------------------
@@ -538,6 +691,24 @@ class Surrogate:
                 k = index[tuple(d)]
                 for t in range(N_TARGET):
                     A[:, N_TARGET + 5 * t + j, k] += e[j] * self.coefficients[:, t, i]
+        # second-derivative coefficients, row 15 t + p for the p-th pair j <= k:
+        # d2/dz_j dz_k of c z^e is c e_j (e_k - [j = k]) z^(e - u_j - u_k),
+        # among the first n_d2terms monomials (degree < d - 1)
+        n_d2terms = int(np.sum(self.exponents.sum(axis=1) <= self.degree - 2))
+        A2 = np.zeros((self.coefficients.shape[0], N_TARGET * 15, max(n_d2terms, 1)))
+        for i, e in enumerate(self.exponents):
+            p = 0
+            for j in range(5):
+                for k in range(j, 5):
+                    d = e.copy()
+                    d[j] -= 1
+                    d[k] -= 1
+                    if d[j] >= 0 and d[k] >= 0:
+                        f = e[j] * (e[k] - (j == k))
+                        c = index[tuple(d)]
+                        for t in range(N_TARGET):
+                            A2[:, 15 * t + p, c] += f * self.coefficients[:, t, i]
+                    p += 1
         itab = np.zeros((3, max(n_terms, 11)), dtype=np.int64)
         itab[0, :n_terms] = parent
         itab[1, :n_terms] = var
@@ -551,6 +722,7 @@ class Surrogate:
         fpar[P_MX:P_ML + 1] = self.margins
         fpar[P_VFLOOR] = V_FLOOR
         self._kargs = (A, itab, geom, fpar)
+        self._hargs = (A, A2, itab, geom, fpar)
 
     # -- evaluation ----------------------------------------------------------
     def _check_rows(self, Q):
@@ -627,11 +799,15 @@ class Surrogate:
         (same layout rules as :meth:`evaluate_into`)."""
         evaluate_kernel(S, Y, J, G, JG, *self._kargs, True, True)
 
-    def sampling_hessians(self, S, h):
-        """Second derivatives in sampling coordinates of the targets and the
-        margins, (n, 4, 5, 5) and (n, 3, 5, 5), by central differences of
-        step ``h`` of the analytic Jacobian (no check of S)."""
-        return sampling_hessians_kernel(S, float(h), *self._kargs)
+    def sampling_hessians(self, S):
+        """Second derivatives in sampling coordinates of the step outputs and
+        the margins, (n, 4, 5, 5) and (n, 3, 5, 5), analytic (no check of S;
+        C-contiguous float64 rows)."""
+        n = S.shape[0]
+        HY = np.empty((n, N_OUT, N_IN, N_IN))
+        HG = np.empty((n, N_MARGIN, N_IN, N_IN))
+        sampling_hessians_kernel(S, HY, HG, *self._hargs)
+        return HY, HG
 
     def in_domain(self, Q):
         """True for each row of Q inside the sampled box (sampling coordinates)."""

@@ -531,7 +531,8 @@ def test_restoration_qp_kernel_matches_its_definition():
 
 def test_loop_kernels_give_numpys_bits():
     """J'v, J p, the l1 violation, the relative feasibility, the largest
-    magnitude, the line search's trial point and the QP's row bounds, each
+    magnitude, the line search's trial point, the QP's row bounds, the
+    stacked bounds and their scales, and the complementarity measure, each
     a numba kernel, against numpy: the same bits, so the kernels leave the
     iterates as they were (the violation's sum is numpy's pairwise
     summation, whose blocks change at 8 and 128 entries)."""
@@ -569,6 +570,35 @@ def test_loop_kernels_give_numpys_bits():
         sqp._step_bounds_kernel(cl, cu, bl, bu, c, p, l, u)
         assert np.array_equal(l, np.concatenate((cl - c, bl - p), dtype=float))
         assert np.array_equal(u, np.concatenate((cu - c, bu - p), dtype=float))
+        lo, hi = np.empty(m + n), np.empty(m + n)
+        isl, isu, eq = np.empty(m), np.empty(m), np.empty(m, dtype=bool)
+        assert sqp._bounds_kernel(cl, cu, bl, bu, lo, hi, isl, isu, eq)
+        assert np.array_equal(lo, np.concatenate((cl, bl))) and np.array_equal(
+            hi, np.concatenate((cu, bu)))
+        assert np.array_equal(isl, iscale_l) and np.array_equal(isu, iscale_u)
+        assert np.array_equal(eq, cl == cu)
+        y = rng.normal(size=m + n)
+        z = np.concatenate((c, p))
+        comp = np.maximum(np.minimum(np.maximum(y, 0.0), hi - z),
+                          np.minimum(np.maximum(-y, 0.0), z - lo))
+        assert sqp._complementarity_kernel(lo, hi, c, p, y) == max(float(comp.max()), 0.0)
+        bad = bl.copy()
+        bad[n // 2] = np.nan
+        assert not sqp._bounds_kernel(cl, cu, bad, bu, lo, hi, isl, isu, eq)
+        assert not sqp._bounds_kernel(cl, cu, bu + 1.0, bu, lo, hi, isl, isu, eq)
+
+def test_an_evaluation_is_finite_only_if_every_entry_is():
+    g, c, jd = np.ones(3), np.ones(2), np.ones(4)
+    assert sqp._squares_finite(1.0, g, c, jd)
+    assert sqp._squares_finite(1.0, g, np.zeros(0), jd)      # m = 0
+    assert not sqp._squares_finite(np.nan, g, c, jd)
+    for a in (g, c, jd):
+        for bad in (np.nan, np.inf, -np.inf, 1e200):   # 1e200 squared overflows
+            keep = a[1]
+            a[1] = bad
+            assert not sqp._squares_finite(1.0, g, c, jd)
+            a[1] = keep
+
 
 def test_the_largest_magnitude_kernels_propagate_nan_and_take_empty_arrays():
     # as abs(a).max() does for NaN; 0 for no entries (the problem with m = 0)

@@ -213,13 +213,16 @@ def _rows_kernel(z0, W, Ym, J, G, JG, hb, hc, cb, cc, clear_x, clear_h, final,
 
 
 @njit(cache=True)
-def _hessian_kernel(z0, W, S, HY, HG, yc, JE, E_sum, clear_x, clear_h, cb, cc,
+def _hessian_kernel(z0, W, S, HY, HG, yc, Ym, J, clear_x, clear_h, cb, cc,
                     xc_lo, xc_hi, gidx, Hel, H):
     """The Lagrangian Hessian f + yc' c (module docstring) into H, from the
-    step model's second derivatives HY, HG in S and the energy's gradient JE
-    in S; Hel is an (NC, NC) work array."""
+    step model's outputs Ym, Jacobian J and second derivatives HY, HG in S;
+    Hel is an (NC, NC) work array."""
     N = W.shape[0]
     H[:] = 0.0
+    E_sum = 0.0
+    for i in range(N):
+        E_sum += Ym[i, 3]
     dist = W[N - 1, X] - z0[0]
     xN = NV * (N - 1) + X
     for i in range(N):
@@ -285,7 +288,7 @@ def _hessian_kernel(z0, W, S, HY, HG, yc, JE, E_sum, clear_x, clear_h, cb, cc,
         for s in range(5):
             gs = gidx[i, S_COLUMNS[s]]
             if gs >= 0:
-                d = JE[i, s] / (dist * dist)
+                d = J[i, 3, s] / (dist * dist)
                 H[xN, gs] -= d
                 H[gs, xN] -= d
     H[xN, xN] += 2.0 * E_sum / dist ** 3
@@ -481,18 +484,13 @@ class HorizonNLP:
         return f, self.grad, self.c, self.jac_data
 
     def hessian(self, w, y_c):
-        """Dense Hessian of the Lagrangian f + y_c' c at ``w`` (module doc).
-
-        The strided slices go to the kernel as contiguous copies: at N = 1
-        numpy flags them contiguous, at N > 1 not, and each layout would be
-        a numba compilation of its own (0.6 s in the middle of a run, on a
-        fresh install)."""
+        """Dense Hessian of the Lagrangian f + y_c' c at ``w`` (module doc)."""
         if self._w_evaluated is None or not _same_point(w, self._w_evaluated):
             self.evaluate(w)
         HY, HG = self.model.hessians(self.S)
         W = w.reshape(self.N, NV)
         _hessian_kernel(self.z0, W, self.S, HY, HG, np.asarray(y_c, dtype=float),
-                        np.ascontiguousarray(self.J[:, 3, :]), float(self.Ym[:, 3].sum()),
+                        self.Ym, self.J,
                         self.clear_x, self.clear_h, self._pp[2], self._pp[3],
                         self._xc_lo, self._xc_hi, self._gidx, self._hel, self.H)
         return self.H

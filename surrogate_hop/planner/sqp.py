@@ -744,6 +744,54 @@ def _feasibility_kernel(cl, cu, cl_iscale, cu_iscale, c):
     return worst
 
 
+
+@njit(cache=True)
+def _squares_finite(f, g, c, jd):
+    """Whether ``f + g'g + c'c + jd'jd`` is finite: every entry is, barring
+    entries beyond 1e154, which are as unusable as NaN."""
+    s = f
+    for a in (g, c, jd):
+        for i in range(a.size):
+            s += a[i] * a[i]
+    return np.isfinite(s)
+
+
+@njit(cache=True)
+def _complementarity_kernel(lo, hi, c, x, y):
+    """``max_i min(|y_i|, slack on the side y_i points to)``, at least 0, over
+    the rows ``(c, x)`` stacked like OSQP's (bounds ``lo, hi``)."""
+    m = c.size
+    worst = 0.0
+    for i in range(y.size):
+        zi = c[i] if i < m else x[i - m]
+        up = min(max(y[i], 0.0), hi[i] - zi)
+        down = min(max(-y[i], 0.0), zi - lo[i])
+        worst = max(worst, up, down)
+    return worst
+
+
+@njit(cache=True)
+def _bounds_kernel(cl, cu, xl, xu, lo, hi, cl_iscale, cu_iscale, eq_mask):
+    """Stack the bounds like OSQP's rows (``lo, hi``: constraints, then
+    variables), fill ``1 / (1 + |bound|)`` of the rows' bounds (an infinite
+    bound capped at 1e300, so that ``(-inf - c) * scale`` stays -inf, not
+    NaN) and the rows' equality mask; False if some ``lo > hi`` or NaN."""
+    m = cl.size
+    for i in range(m):
+        lo[i] = cl[i]
+        hi[i] = cu[i]
+        cl_iscale[i] = 1.0 / (1.0 + min(abs(cl[i]), 1e300))
+        cu_iscale[i] = 1.0 / (1.0 + min(abs(cu[i]), 1e300))
+        eq_mask[i] = cl[i] == cu[i]
+    for i in range(xl.size):
+        lo[m + i] = xl[i]
+        hi[m + i] = xu[i]
+    ok = True
+    for i in range(lo.size):
+        if not lo[i] <= hi[i]:
+            ok = False
+    return ok
+
 def load_kernels():
     """Load (or, on a fresh install, compile) the numba kernels that a
     solve may call only on some problems: the restoration QP's assembly and
@@ -1035,6 +1083,13 @@ class SQPSolver:
         self._y_last = np.zeros(m + n)
         self._rho_start = AUGMENT_RHO0   # see _set_exact_hessian
         self._z = np.empty(m + n)   # scratch: (c, x) stacked like OSQP's rows
+        # the bounds as _read_bounds stacks them at every solve, and what it
+        # derives from them
+        self._lo, self._hi = np.empty(m + n), np.empty(m + n)
+        self._cl, self._xl = self._lo[:m], self._lo[m:]
+        self._cu, self._xu = self._hi[:m], self._hi[m:]
+        self._cl_iscale, self._cu_iscale = np.empty(m), np.empty(m)
+        self._eq_mask = np.empty(m, dtype=np.bool_)
 
     # -- set-up --------------------------------------------------------------
     def _build_qp(self, osqp_settings):
@@ -1133,10 +1188,7 @@ class SQPSolver:
                 f"evaluate() returned grad_f {g.shape}, c {c.shape}, jac_data "
                 f"{jd.shape}; expected ({self.n},), ({self.m},), "
                 f"({self.jac_nnz},)")
-        # Sums of squares are finite iff every entry is, barring entries
-        # beyond 1e154, which are as unusable as NaN.  Dots are the cheapest
-        # reductions numpy offers (no Python-level wrapper).
-        if not math.isfinite(f + float(g.dot(g)) + float(c.dot(c)) + float(jd.dot(jd))):
+        if not _squares_finite(f, g, c, jd):
             if at_start:
                 raise SurrogateHopError(
                     "evaluate() returned non-finite values at the start point; "
@@ -1170,12 +1222,7 @@ class SQPSolver:
         Zero iff complementary; a multiplier pointing at an infinite bound
         counts in full (wrong sign for that row).
         """
-        z = self._z
-        z[: self.m] = c
-        z[self.m:] = x
-        up = np.minimum(np.maximum(y, 0.0), self._hi - z)
-        down = np.minimum(np.maximum(-y, 0.0), z - self._lo)
-        return max(float(np.maximum(up, down, out=up).max()), 0.0)
+        return _complementarity_kernel(self._lo, self._hi, c, x, y)
 
     def _kkt_test(self, x, c, grad_lag, y):
         """Convergence test at ``(x, y)``; cheapest measure first.
@@ -1521,20 +1568,13 @@ class SQPSolver:
             raise SurrogateHopError(
                 f"bounds have shapes xl {xl.shape}, xu {xu.shape}, cl "
                 f"{cl.shape}, cu {cu.shape}; expected ({n},) and ({m},)")
-        # Stacked like OSQP's rows: constraints, then variable bounds.
-        lo = np.concatenate((cl, xl))
-        hi = np.concatenate((cu, xu))
-        # One comparison catches lo > hi and NaN (which compares False).
-        if not (lo <= hi).all():
+        # Stacked like OSQP's rows: constraints, then variable bounds; the
+        # rows' parts are views.
+        lo, hi = self._lo, self._hi
+        if not _bounds_kernel(cl, cu, xl, xu, lo, hi, self._cl_iscale, self._cu_iscale,
+                              self._eq_mask):
             raise SurrogateHopError(
                 "bounds need cl <= cu and xl <= xu, without NaN")
-        self._lo, self._hi = lo, hi
-        self._cl, self._xl = lo[:m], lo[m:]
-        self._cu, self._xu = hi[:m], hi[m:]
-        # 1 / (1 + |bound|); an infinite bound is never the violated one, and
-        # capping it keeps (-inf - c) * scale at -inf instead of NaN.
-        self._cl_iscale = 1.0 / (1.0 + np.minimum(np.abs(self._cl), 1e300))
-        self._cu_iscale = 1.0 / (1.0 + np.minimum(np.abs(self._cu), 1e300))
 
     def solve(self, x0, y0=None) -> SQPResult:
         """Solve the problem from ``x0``, reusing the OSQP instance and ``B``.
@@ -1556,7 +1596,6 @@ class SQPSolver:
         t_start = time.perf_counter()
         n, m = self.n, self.m
         self._read_bounds()
-        self._eq_mask = self._cl == self._cu
         x = np.array(x0, dtype=float).reshape(-1)
         if x.size != n or not math.isfinite(float(x.dot(x))):
             raise SurrogateHopError(f"x0 must be {n} finite numbers")

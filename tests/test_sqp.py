@@ -532,7 +532,8 @@ def test_restoration_qp_kernel_matches_its_definition():
 def test_loop_kernels_give_numpys_bits():
     """J'v, J p, the l1 violation, the relative feasibility, the largest
     magnitude, the line search's trial point, the QP's row bounds, the
-    stacked bounds and their scales, and the complementarity measure, each
+    stacked bounds and their scales, the complementarity measure and the
+    largest bound violation, each
     a numba kernel, against numpy: the same bits, so the kernels leave the
     iterates as they were (the violation's sum is numpy's pairwise
     summation, whose blocks change at 8 and 128 entries)."""
@@ -582,6 +583,8 @@ def test_loop_kernels_give_numpys_bits():
         comp = np.maximum(np.minimum(np.maximum(y, 0.0), hi - z),
                           np.minimum(np.maximum(-y, 0.0), z - lo))
         assert sqp._complementarity_kernel(lo, hi, c, p, y) == max(float(comp.max()), 0.0)
+        worst = max(float(np.maximum(lo - z, z - hi).max()), 0.0)
+        assert sqp._max_violation_kernel(lo, hi, c, p) == worst
         bad = bl.copy()
         bad[n // 2] = np.nan
         assert not sqp._bounds_kernel(cl, cu, bad, bu, lo, hi, isl, isu, eq)

@@ -338,8 +338,8 @@ class HorizonNLP:
         self.cl = np.zeros(self.m)
         self.cu = np.zeros(self.m)
         self._static_bounds()
-        self._clr_rows = NR * np.arange(N) + R_CLR     # rows set per solve
-        self._apex_rows = NR * np.arange(N) + R_APEX
+        self._clr_rows = slice(R_CLR, NR * N, NR)     # rows set per solve
+        self._apex_rows = slice(R_APEX, NR * N, NR)
         # work arrays for the hot loop
         self.S = np.empty((N, 5))
         self.Ym = np.empty((N, 4))
@@ -467,7 +467,7 @@ class HorizonNLP:
         self.cl[rows] = target.get("y_rel_min", -np.inf)
         self.cu[rows] = np.inf
         if self.terminal == RECEDING and "y_rel_last_min" in target:
-            r = rows[-1]
+            r = NR * (self.N - 1) + R_APEX
             self.cl[r] = max(self.cl[r], target["y_rel_last_min"])
 
     # -- evaluation ----------------------------------------------------------------

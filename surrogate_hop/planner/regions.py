@@ -106,6 +106,7 @@ class Regions:
         self.safe = self._safe.tolist()
         self.tops = block_tops_of(view, self._safe).tolist() if self.safe else []
         self.right_ends = view.blocks[:, 1:].tolist()   # (x_right, height) of each block
+        self._reach = {}
 
     def sequences(self, z0, N, x_end, limits, v_range):
         """See :func:`sequences`."""
@@ -113,7 +114,10 @@ class Regions:
         if not safe:
             return []
         heights = [top[2] for top in self.tops]
-        reach_at = {}      # first-foothold reach by the height of the top
+        # first-foothold reach by the height of the top, shared by the calls
+        # from the same apex (a replan's values of N)
+        reach_at = self._reach.setdefault(
+            (*(float(v) for v in z0), *limits.theta, *(float(v) for v in v_range)), {})
         spacing_lo, spacing_hi = FOOT_SPACING
         x_last = x_end - LAST_FOOT_TO_APEX[1]   # the last apex reaches x_end
         found = []

@@ -324,6 +324,8 @@ _QP_MAX_ITER = int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 # 0-9, side by side, for a mean MCOT within 0.1 % (on all 150: the same 149
 # arrived, mean MCOT equal to 1e-4). Held QPs keep their unfinished steps:
 # they are what is left once restoration has failed.
+_NO_VALUES = np.empty(0)   # an empty array argument of _squares_finite
+
 ADAPTIVE_RHO_ITER = 1000
 FIXED_RHO = 1.0
 # Optimality tolerance of the active-set solve (``coarse_eps`` and
@@ -748,12 +750,25 @@ def _feasibility_kernel(cl, cu, cl_iscale, cu_iscale, c):
 @njit(cache=True)
 def _squares_finite(f, g, c, jd):
     """Whether ``f + g'g + c'c + jd'jd`` is finite: every entry is, barring
-    entries beyond 1e154, which are as unusable as NaN."""
+    entries beyond 1e154, which are as unusable as NaN. (Also the test of a
+    QP's pair, ``f = 0`` and an empty ``jd``.)"""
     s = f
     for a in (g, c, jd):
         for i in range(a.size):
             s += a[i] * a[i]
     return np.isfinite(s)
+
+
+@njit(cache=True)
+def _max_violation_kernel(lo, hi, c, x):
+    """The largest bound violation of the rows ``(c, x)`` stacked like
+    OSQP's (bounds ``lo, hi``), at least 0."""
+    m = c.size
+    worst = 0.0
+    for i in range(lo.size):
+        zi = c[i] if i < m else x[i - m]
+        worst = max(worst, lo[i] - zi, zi - hi[i])
+    return worst
 
 
 @njit(cache=True)
@@ -1082,7 +1097,6 @@ class SQPSolver:
         # Multipliers of the last QP, the default dual warm start of a solve.
         self._y_last = np.zeros(m + n)
         self._rho_start = AUGMENT_RHO0   # see _set_exact_hessian
-        self._z = np.empty(m + n)   # scratch: (c, x) stacked like OSQP's rows
         # the bounds as _read_bounds stacks them at every solve, and what it
         # derives from them
         self._lo, self._hi = np.empty(m + n), np.empty(m + n)
@@ -1272,7 +1286,7 @@ class SQPSolver:
         if status in _QP_INFEASIBLE:
             return _QP_PRIMAL_INFEASIBLE, None, None
         if status in _QP_USABLE:
-            if math.isfinite(float(p.dot(p)) + float(y.dot(y))):
+            if _squares_finite(0.0, p, y, _NO_VALUES):
                 self._qp_solved = status == _QP_SOLVED
                 return _QP_OK, p, y
         return _QP_FAILED, None, None
@@ -1422,7 +1436,7 @@ class SQPSolver:
                                            p_feasible=self._p_zero)
         self._qp_solved = False     # no multipliers of the NLP in this QP
         if status in _QP_USABLE:
-            if math.isfinite(float(p.dot(p))):
+            if _squares_finite(0.0, p, _NO_VALUES, _NO_VALUES):
                 return _QP_OK, p, y
         return _QP_FAILED, None, y
 
@@ -1810,11 +1824,7 @@ class SQPSolver:
         else:
             stat = _abs_max(g + self._jt(jd, y[:m]) + y[m:])
             comp = self._complementarity(x, c, y)
-        z = self._z
-        z[:m] = c
-        z[m:] = x
-        max_violation = max(float(np.maximum(self._lo - z, z - self._hi).max()),
-                            0.0)
+        max_violation = _max_violation_kernel(self._lo, self._hi, c, x)
         return SQPResult(
             x=x.copy(), y=np.array(y, dtype=float), f=float(f),
             success=status == "converged", status=status,

@@ -311,6 +311,7 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
             " sqp._jacobian_product, sqp._violation_kernel, sqp._feasibility_kernel,"
             " sqp._abs_max, sqp._trial_point, sqp._step_bounds_kernel, sqp._bounds_kernel,"
             " sqp._complementarity_kernel, sqp._squares_finite, sqp._max_violation_kernel,"
+            " sqp._lagrangian_gradient, sqp._model_violation,"
             " dualqp.dual_active_set_solve, nlp._same_point)\n"
             "model = make_model('surrogate')\n"
             "warm_up(model)\n"
@@ -325,7 +326,7 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
                          check=True)
     # loaded by the warm-up, with the signatures that a run's restoration
     # QPs and exact steps then use (no new compilation in them)
-    assert out.stdout.split() == ["1"] * 35
+    assert out.stdout.split() == ["1"] * 39
 
 
 def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):

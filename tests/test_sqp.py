@@ -532,8 +532,9 @@ def test_restoration_qp_kernel_matches_its_definition():
 def test_loop_kernels_give_numpys_bits():
     """J'v, J p, the l1 violation, the relative feasibility, the largest
     magnitude, the line search's trial point, the QP's row bounds, the
-    stacked bounds and their scales, the complementarity measure and the
-    largest bound violation, each
+    stacked bounds and their scales, the complementarity measure, the
+    largest bound violation, the Lagrangian's gradient and the linearised
+    rows' violation, each
     a numba kernel, against numpy: the same bits, so the kernels leave the
     iterates as they were (the violation's sum is numpy's pairwise
     summation, whose blocks change at 8 and 128 entries)."""
@@ -585,6 +586,15 @@ def test_loop_kernels_give_numpys_bits():
         assert sqp._complementarity_kernel(lo, hi, c, p, y) == max(float(comp.max()), 0.0)
         worst = max(float(np.maximum(lo - z, z - hi).max()), 0.0)
         assert sqp._max_violation_kernel(lo, hi, c, p) == worst
+        g = rng.normal(size=n)
+        jty, grad = np.empty(n), np.empty(n)
+        stat = sqp._lagrangian_gradient(jd, rows, cols, g, y, jty, grad)
+        jty_np = np.bincount(cols, weights=jd * y[rows], minlength=n)
+        assert np.array_equal(jty, jty_np) and np.array_equal(grad, g + jty_np + y[m:])
+        assert stat == abs(grad).max()
+        work = np.empty(m)
+        assert sqp._model_violation(jd, rows, cols, c, p, cl, cu, work) == np.add.reduce(
+            np.maximum(np.maximum(cl - (c + jp), (c + jp) - cu), 0.0))
         bad = bl.copy()
         bad[n // 2] = np.nan
         assert not sqp._bounds_kernel(cl, cu, bad, bu, lo, hi, isl, isu, eq)

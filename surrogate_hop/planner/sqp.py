@@ -652,6 +652,27 @@ def _abs_max(a):
 
 
 @njit(cache=True)
+def _lagrangian_gradient(jd, jac_rows, jac_cols, g, y, jty, grad):
+    """``jty = J' y_c`` and ``grad = g + jty + y_x`` (``y = (y_c, y_x)``, as
+    numpy's two additions round it), in place; returns ``max |grad|``."""
+    _jacobian_product(jd, jac_cols, jac_rows, y, jty)
+    m = y.size - g.size
+    for j in range(g.size):
+        grad[j] = g[j] + jty[j] + y[m + j]
+    return _abs_max(grad)
+
+
+@njit(cache=True)
+def _model_violation(jd, jac_rows, jac_cols, c, p, cl, cu, work):
+    """The l1 violation of the linearised rows ``c + J p`` (``work``, size m,
+    receives them)."""
+    _jacobian_product(jd, jac_rows, jac_cols, p, work)
+    for i in range(c.size):
+        work[i] = c[i] + work[i]
+    return _violation_kernel(cl, cu, work)
+
+
+@njit(cache=True)
 def _step_bounds_kernel(cl, cu, xl, xu, c, x, l, u):
     """``l = (cl - c, xl - x)``, ``u = (cu - c, xu - x)``: the QP's row
     bounds for a step from ``x`` (as numpy's four subtractions round them)."""
@@ -809,8 +830,8 @@ def _bounds_kernel(cl, cu, xl, xu, lo, hi, cl_iscale, cu_iscale, eq_mask):
 
 def load_kernels():
     """Load (or, on a fresh install, compile) the numba kernels that a
-    solve may call only on some problems: the restoration QP's assembly and
-    both active-set methods. A planner's warm-up may meet no restoration
+    solve may call only on some problems: the restoration QP's assembly,
+    the second-order correction's J p and the active-set methods. A planner's warm-up may meet no restoration
     QP, and the first one inside a replan would pay for the load."""
     n, m = 1, 1
     P, q = np.empty((n, n)), np.empty(n)
@@ -818,6 +839,8 @@ def load_kernels():
     idx = np.zeros(1, dtype=np.int64)
     _restoration_qp(np.ones(1), idx, idx, np.ones(m, dtype=np.bool_), RESTORATION_REG,
                     l, u, P, q)
+    # J p of a second-order correction, called from Python only there
+    _jacobian_product(np.ones(1), idx, idx, q, np.empty(m))
     return load_qp_kernels() and load_dual_kernels()
 
 
@@ -1100,6 +1123,7 @@ class SQPSolver:
         # the bounds as _read_bounds stacks them at every solve, and what it
         # derives from them
         self._lo, self._hi = np.empty(m + n), np.empty(m + n)
+        self._grad_work, self._row_work = np.empty(n), np.empty(m)   # kernels' scratch
         self._cl, self._xl = self._lo[:m], self._lo[m:]
         self._cu, self._xu = self._hi[:m], self._hi[m:]
         self._cl_iscale, self._cu_iscale = np.empty(m), np.empty(m)
@@ -1216,6 +1240,13 @@ class SQPSolver:
         _jacobian_product(jd, self._jac_cols, self._jac_rows, v, out)
         return out
 
+    def _lagrangian(self, jd, g, y):
+        """``(J' y_c, max |g + J' y_c + y_x|)``: the multipliers' part of the
+        Lagrangian's gradient, and the largest magnitude of the gradient."""
+        jty = np.empty(self.n)
+        return jty, _lagrangian_gradient(jd, self._jac_rows, self._jac_cols, g, y, jty,
+                                         self._grad_work)
+
     def _jp(self, jd, p):
         """``J p`` from the Jacobian values, shape (m,)."""
         out = np.empty(self.m)
@@ -1238,13 +1269,14 @@ class SQPSolver:
         """
         return _complementarity_kernel(self._lo, self._hi, c, x, y)
 
-    def _kkt_test(self, x, c, grad_lag, y):
-        """Convergence test at ``(x, y)``; cheapest measure first.
+    def _kkt_test(self, x, c, stat, y):
+        """Convergence test at ``(x, y)``, ``stat`` the largest magnitude of
+        the Lagrangian's gradient there (:meth:`_lagrangian`); cheapest
+        measure first.
 
         On success the (stationarity, complementarity) pair is kept in
         ``self._passed`` for the result, so it is not computed twice.
         """
-        stat = _abs_max(grad_lag)
         if stat > self.tol_opt or self._feasibility(c) > self.tol_feas:
             return False
         comp = self._complementarity(x, c, y)
@@ -1633,7 +1665,7 @@ class SQPSolver:
 
         f, g, c, jd = self._evaluate(x, at_start=True)
         viol = self._violation_l1(c)
-        converged = self._kkt_test(x, c, g + self._jt(jd, y[:m]) + y[m:], y)
+        converged = self._kkt_test(x, c, self._lagrangian(jd, g, y)[1], y)
         status = "converged" if converged else None
         p_ws = np.zeros(n)
         mu = 0.0
@@ -1708,12 +1740,14 @@ class SQPSolver:
                 yq_c = yq[:m]
                 # KKT test at the current point with the new multipliers (a
                 # restoration step is taken only at an infeasible point).
-                jty = self._jt(jd, yq_c)
-                if not restoring and self._kkt_test(x, c, g + jty + yq[m:], yq):
-                    y = yq
-                    status = "converged"
-                    break
-                viol_model = self._violation_l1(c + self._jp(jd, p))
+                if not restoring:
+                    jty, stat = self._lagrangian(jd, g, yq)
+                    if self._kkt_test(x, c, stat, yq):
+                        y = yq
+                        status = "converged"
+                        break
+                viol_model = _model_violation(jd, self._jac_rows, self._jac_cols, c, p,
+                                              self._cl, self._cu, self._row_work)
                 if restoring and (_abs_max(p) <= tol_step or
                                   viol_model > (1.0 - RESTORATION_STATIONARY) * viol):
                     # The violation's linearisation is stationary (its
@@ -1797,19 +1831,17 @@ class SQPSolver:
             # start).
             if qp_solved:
                 y = yq
-            jty_new = self._jt(jd_new, y[:m])
-            grad_lag_new = g_new + jty_new
+            jty_new, stat = self._lagrangian(jd_new, g_new, y)
             if self.hessian_mode == "bfgs":
                 # both gradients of the Lagrangian with the same multipliers
                 jty_old = jty if qp_solved else self._jt(jd, y[:m])
-                self._bfgs_update(x_new - x, grad_lag_new - (g + jty_old))
+                self._bfgs_update(x_new - x, (g_new + jty_new) - (g + jty_old))
             keep_newton_hessian = (not restoring and alpha == 1.0 and recoveries == 0
                                    and _abs_max(x_new - x) <= HESSIAN_REUSE_STEP)
             x, f, g, c, jd = x_new, f_new, g_new, c_new, jd_new
             # The linear model says (1 - alpha) p of this step remains.
             p_ws = (1.0 - alpha) * p
-            grad_lag_new += y[m:]
-            if self._kkt_test(x, c, grad_lag_new, y):
+            if self._kkt_test(x, c, stat, y):
                 status = "converged"
             elif self.stall_iterations is not None and stalled >= self.stall_iterations:
                 status = "infeasible"
@@ -1822,7 +1854,7 @@ class SQPSolver:
         if status == "converged" and self._passed is not None:
             stat, comp = self._passed
         else:
-            stat = _abs_max(g + self._jt(jd, y[:m]) + y[m:])
+            stat = self._lagrangian(jd, g, y)[1]
             comp = self._complementarity(x, c, y)
         max_violation = _max_violation_kernel(self._lo, self._hi, c, x)
         return SQPResult(

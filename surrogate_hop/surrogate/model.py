@@ -81,6 +81,65 @@ N_FPAR = 5
 # Kernels
 
 @njit(cache=True, inline="always")
+def _tables(itab, geom):
+    """The kernels' tables unpacked (:func:`evaluate_kernel`, Parameters):
+    parent, var, ncell, strides, n_dterms, edges, blend, center, half."""
+    return (itab[0], itab[1], itab[2, 0:5], itab[2, 5:10], itab[2, 10],
+            geom[0], geom[1], geom[2], geom[3])
+
+
+@njit(cache=True, inline="always")
+def _local_coordinates(comb, cnt, idx, s, strides, center, half, bsel, ih, z):
+    """The flat index of cell number ``comb`` of those that s blends (bit j
+    of ``comb`` picks one of coordinate j's two cells, where it has two);
+    per coordinate, which one (``bsel``), 1 / its half-width (``ih``) and
+    s in its local coordinates (``z``)."""
+    code = comb
+    cell = 0
+    for j in range(5):
+        b = 0
+        if cnt[j] == 2:
+            b = code & 1
+            code >>= 1
+        bsel[j] = b
+        kj = idx[j, b]
+        cell += strides[j] * kj
+        ih[j] = 1.0 / half[j, kj]
+        z[j] = (s[j] - center[j, kj]) * ih[j]
+    return cell
+
+
+@njit(cache=True, inline="always")
+def _cell_values(A, cell, z, parent, var, m, val, W, T):
+    """The monomials ``m`` of z and the cell's four target polynomials
+    (rows 0..3 of its coefficient block) at z, into ``val``, and ``W`` times
+    them added to ``T``: contiguous dot products over shared monomials,
+    which vectorise."""
+    m[0] = 1.0
+    for i in range(1, m.size):
+        m[i] = m[parent[i]] * z[var[i]]
+    for t in range(N_TARGET):
+        acc = 0.0
+        for i in range(m.size):
+            acc += A[cell, t, i] * m[i]
+        val[t] = acc
+        T[t] += W * acc
+
+
+@njit(cache=True, inline="always")
+def _cell_gradients(A, cell, m, n_dterms, grad):
+    """d target_t / d z_j of the cell's polynomials (rows 4 + 5 t + j, on
+    the monomials of degree < d), into ``grad[t, j]``."""
+    for t in range(N_TARGET):
+        for j in range(5):
+            r = N_TARGET + 5 * t + j
+            acc = 0.0
+            for i in range(n_dterms):
+                acc += A[cell, r, i] * m[i]
+            grad[t, j] = acc
+
+
+@njit(cache=True, inline="always")
 def _cell_weights(s, ncell, edges, blend, cnt, idx, w, dw, d2w):
     """The cells that a point s of sampling coordinates blends, per coordinate.
 
@@ -182,20 +241,13 @@ def evaluate_kernel(Q, Y, J, G, JG, A, itab, geom, fpar, want_jac, sampling):
     dT = np.empty((N_TARGET, 5))
     z = np.empty(5)
     ih = np.empty(5)
+    bsel = np.empty(5, dtype=np.int64)
     dW = np.empty(5)
     val = np.empty(N_TARGET)
+    gA = np.empty((N_TARGET, 5))
     Ys = np.empty((4, 5))
     Gs = np.empty((3, 5))
-    n_terms = A.shape[2]
-    parent = itab[0]
-    var = itab[1]
-    ncell = itab[2, 0:5]
-    strides = itab[2, 5:10]
-    n_dterms = itab[2, 10]
-    edges = geom[0]
-    blend = geom[1]
-    center = geom[2]
-    half = geom[3]
+    parent, var, ncell, strides, n_dterms, edges, blend, center, half = _tables(itab, geom)
     for row in range(Q.shape[0]):
         xd = Q[row, 0]
         th = Q[row, 2]
@@ -230,55 +282,28 @@ def evaluate_kernel(Q, Y, J, G, JG, A, itab, geom, fpar, want_jac, sampling):
             for j in range(5):
                 dT[t, j] = 0.0
         for comb in range(ncomb):
-            code = comb
-            cell = 0
+            cell = _local_coordinates(comb, cnt, idx, s, strides, center, half, bsel, ih, z)
             W = 1.0
             for j in range(5):
-                b = 0
-                if cnt[j] == 2:
-                    b = code & 1
-                    code >>= 1
-                kj = idx[j, b]
-                cell += strides[j] * kj
-                ih[j] = 1.0 / half[j, kj]
-                z[j] = (s[j] - center[j, kj]) * ih[j]
-                dW[j] = dw[j, b]      # d w_j / d s_j for now; products below
-                W *= w[j, b]
-            # The cell's polynomials (rows 0..3 of its coefficient block) and their
-            # gradients in s (rows 4 + 5 t + j, on the monomials of degree < d):
-            # contiguous dot products over shared monomials, which vectorise.
-            m[0] = 1.0
-            for i in range(1, n_terms):
-                m[i] = m[parent[i]] * z[var[i]]
-            for t in range(N_TARGET):
-                acc = 0.0
-                for i in range(n_terms):
-                    acc += A[cell, t, i] * m[i]
-                val[t] = acc
-                T[t] += W * acc
+                dW[j] = dw[j, bsel[j]]      # d w_j / d s_j for now; products below
+                W *= w[j, bsel[j]]
+            # the cell's polynomials and their gradients in s
+            _cell_values(A, cell, z, parent, var, m, val, W, T)
             if not want_jac:
                 continue
             for j in range(5):
                 pw = dW[j]
                 if pw != 0.0:   # d(prod_i w_i)/ds_j: only a blended coordinate has one
-                    code = comb
                     for i in range(5):
-                        b = 0
-                        if cnt[i] == 2:
-                            b = code & 1
-                            code >>= 1
                         if i != j:
-                            pw *= w[i, b]
+                            pw *= w[i, bsel[i]]
                     for t in range(N_TARGET):
                         dT[t, j] += pw * val[t]
             if W != 0.0:
+                _cell_gradients(A, cell, m, n_dterms, gA)
                 for t in range(N_TARGET):
                     for j in range(5):
-                        r = N_TARGET + 5 * t + j
-                        acc = 0.0
-                        for i in range(n_dterms):
-                            acc += A[cell, r, i] * m[i]
-                        dT[t, j] += W * acc * ih[j]
+                        dT[t, j] += W * gA[t, j] * ih[j]
 
         # Compose the step outputs (exact descent and ascent, energy balance)
         q_to = T[0]
@@ -374,6 +399,7 @@ def sampling_hessians_kernel(S, HY, HG, A, A2, itab, geom, fpar):
     s = np.empty(5)
     cnt = np.empty(5, dtype=np.int64)
     idx = np.empty((5, 2), dtype=np.int64)
+    bsel = np.empty(5, dtype=np.int64)
     w = np.empty((5, 2))
     dw = np.empty((5, 2))
     d2w = np.empty((5, 2))
@@ -389,17 +415,8 @@ def sampling_hessians_kernel(S, HY, HG, A, A2, itab, geom, fpar):
     T = np.empty(N_TARGET)
     dT = np.empty((N_TARGET, 5))
     HT = np.empty((N_TARGET, 5, 5))
-    n_terms = A.shape[2]
     n_d2terms = A2.shape[2]
-    parent = itab[0]
-    var = itab[1]
-    ncell = itab[2, 0:5]
-    strides = itab[2, 5:10]
-    n_dterms = itab[2, 10]
-    edges = geom[0]
-    blend = geom[1]
-    center = geom[2]
-    half = geom[3]
+    parent, var, ncell, strides, n_dterms, edges, blend, center, half = _tables(itab, geom)
     beta = fpar[P_BETA]
     for row in range(S.shape[0]):
         xd = S[row, 0]
@@ -414,20 +431,11 @@ def sampling_hessians_kernel(S, HY, HG, A, A2, itab, geom, fpar):
         dT[:] = 0.0
         HT[:] = 0.0
         for comb in range(ncomb):
-            code = comb
-            cell = 0
+            cell = _local_coordinates(comb, cnt, idx, s, strides, center, half, bsel, ih, z)
             for j in range(5):
-                b = 0
-                if cnt[j] == 2:
-                    b = code & 1
-                    code >>= 1
-                kj = idx[j, b]
-                cell += strides[j] * kj
-                ih[j] = 1.0 / half[j, kj]
-                z[j] = (s[j] - center[j, kj]) * ih[j]
-                wj[j] = w[j, b]
-                dwj[j] = dw[j, b]
-                d2wj[j] = d2w[j, b]
+                wj[j] = w[j, bsel[j]]
+                dwj[j] = dw[j, bsel[j]]
+                d2wj[j] = d2w[j, bsel[j]]
             # W and its derivatives: products of the 1D weights, one factor
             # differentiated (or two)
             W = 1.0
@@ -449,22 +457,12 @@ def sampling_hessians_kernel(S, HY, HG, A, A2, itab, geom, fpar):
                             hjk *= wj[i]
                     HW[j, k] = hjk
                     HW[k, j] = hjk
-            m[0] = 1.0
-            for i in range(1, n_terms):
-                m[i] = m[parent[i]] * z[var[i]]
+            _cell_values(A, cell, z, parent, var, m, val, W, T)
+            _cell_gradients(A, cell, m, n_dterms, gP)
             for t in range(N_TARGET):
-                acc = 0.0
-                for i in range(n_terms):
-                    acc += A[cell, t, i] * m[i]
-                val[t] = acc
                 for j in range(5):
-                    r = N_TARGET + 5 * t + j
-                    acc = 0.0
-                    for i in range(n_dterms):
-                        acc += A[cell, r, i] * m[i]
-                    gP[t, j] = acc * ih[j]
+                    gP[t, j] *= ih[j]     # in s
             for t in range(N_TARGET):
-                T[t] += W * val[t]
                 for j in range(5):
                     dT[t, j] += gW[j] * val[t] + W * gP[t, j]
                 p = 0

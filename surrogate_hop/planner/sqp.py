@@ -767,7 +767,6 @@ def _feasibility_kernel(cl, cu, cl_iscale, cu_iscale, c):
     return worst
 
 
-
 @njit(cache=True)
 def _squares_finite(f, g, c, jd):
     """Whether ``f + g'g + c'c + jd'jd`` is finite: every entry is, barring
@@ -828,11 +827,13 @@ def _bounds_kernel(cl, cu, xl, xu, lo, hi, cl_iscale, cu_iscale, eq_mask):
             ok = False
     return ok
 
+
 def load_kernels():
     """Load (or, on a fresh install, compile) the numba kernels that a
     solve may call only on some problems: the restoration QP's assembly,
-    the second-order correction's J p and the active-set methods. A planner's warm-up may meet no restoration
-    QP, and the first one inside a replan would pay for the load."""
+    the second-order correction's J p and the active-set methods. A
+    planner's warm-up may meet no restoration QP or correction, and the
+    first one inside a replan would pay for the load."""
     n, m = 1, 1
     P, q = np.empty((n, n)), np.empty(n)
     l, u = np.array([0.5, -1.0]), np.array([0.5, 1.0])

@@ -36,7 +36,9 @@ weight of a cell falls from 1 to 0 across a band of half-width ``blend`` about
 each interior face with the C^1 smoothstep 3r^2 - 2r^3, and the tensor
 product of the 1D weights sums to one. The surrogate and its Jacobian are
 therefore continuous across faces (C^1); both cells of a band were fitted on
-samples covering it.
+samples covering it. The second derivatives (the planner's Newton Hessian,
+:func:`sampling_hessians_kernel`) are analytic too, and jump at the edges of
+the bands, where the smoothstep's second derivative does.
 
 Kernels are ``@njit(cache=True)``, write into preallocated outputs and do no
 validation; :class:`Surrogate` is the checking Python API over them.

@@ -152,6 +152,10 @@ def test_clearance_counts_only_tops_that_can_lie_under_the_fall():
     # a later step: from a foothold on the second flight, or on the first
     assert regions.clearances(terr, (1, 2), 0.0)[1].tolist() == [3.0, 0.5]
     assert regions.clearances(terr, (0, 2), 0.0)[1].tolist() == [3.0, 0.7]
+    # one Regions asked all of them in turn (it keeps what it has read)
+    regs = regions.Regions(terr)
+    for seq, x0 in (((2,), 2.5), ((2,), 1.0), ((1, 2), 0.0), ((0, 2), 0.0), ((2,), 2.5)):
+        assert np.array_equal(regs.clearances(seq, x0), regions.clearances(terr, seq, x0))
 
 
 def test_first_foothold_range_gives_the_bits_of_its_numpy_form():

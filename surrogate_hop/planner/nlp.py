@@ -73,6 +73,8 @@ numpy form of the same sums cost more in per-call dispatch than in
 arithmetic: at N = 3 with the surrogate, an evaluation took 67 us and a
 Hessian 111 us in numpy, 6 us and 21 us as kernels.
 """
+import math
+
 import numpy as np
 from numba import njit
 
@@ -391,7 +393,7 @@ class HorizonNLP:
                 self.xl[b + XD], self.xu[b + XD] = lo[0], hi[0]
             else:
                 self.xl[b + XD] = 0.0
-            self._xd_domain.append((self.xl[b + XD], self.xu[b + XD]))
+            self._xd_domain.append((float(self.xl[b + XD]), float(self.xu[b + XD])))
             r = NR * i
             self.cl[r + R_LEN], self.cu[r + R_LEN] = lim.step_length
             self.cl[r + R_G0:r + R_G0 + N_MARGINS] = 0.0
@@ -443,9 +445,9 @@ class HorizonNLP:
             self.clear_x[:], self.clear_h[:] = 0.0, -np.inf
         else:
             self.clear_x[:], self.clear_h[:] = clearance[:, 0], clearance[:, 1]
-        rows = self._clr_rows
-        self.cl[rows] = np.where(np.isfinite(self.clear_h), 0.0, -np.inf)
-        self.cu[rows] = np.inf
+        for i, h in enumerate(self.clear_h.tolist()):   # (Python floats: cheaper here)
+            self.cl[NR * i + R_CLR] = 0.0 if math.isfinite(h) else -np.inf
+        self.cu[self._clr_rows] = np.inf
         # every planned apex stays in the band around the goal speed and above
         # the floor of apex heights (the final one is pinned in a final plan)
         lo, hi = target.get("xd_band", (-np.inf, np.inf))

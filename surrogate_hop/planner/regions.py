@@ -107,6 +107,7 @@ class Regions:
         self.tops = block_tops_of(view, self._safe).tolist() if self.safe else []
         self.right_ends = view.blocks[:, 1:].tolist()   # (x_right, height) of each block
         self._reach = {}
+        self._clearance = {}
 
     def sequences(self, z0, N, x_end, limits, v_range):
         """See :func:`sequences`."""
@@ -175,15 +176,19 @@ class Regions:
                            final_state is not None, float(xd_last), float(y_last))
 
     def clearances(self, seq, x0):
-        """See :func:`clearances`."""
-        out = np.empty((len(seq), 2))
+        """See :func:`clearances`. (A replan's sequences share most of their
+        footholds and the intervals before them: each pair is read once.)"""
+        out = []
         for i, k in enumerate(seq):
             xl, _, h = self.tops[k]
             start = max(xl - CLEARANCE_REACH, x0 if i == 0 else self.safe[seq[i - 1]][0])
-            H = max((hb for xb, hb in self.right_ends if start < xb <= xl + 1e-12),
-                    default=-np.inf)
-            out[i] = (xl, H if H > h else -np.inf)
-        return out
+            row = self._clearance.get((k, start))
+            if row is None:
+                H = max((hb for xb, hb in self.right_ends if start < xb <= xl + 1e-12),
+                        default=-np.inf)
+                row = self._clearance[k, start] = (xl, H if H > h else -np.inf)
+            out.append(row)
+        return np.array(out, dtype=float).reshape(-1, 2)
 
     def foothold_boxes(self, seq):
         """See :func:`foothold_boxes`."""

@@ -534,10 +534,9 @@ def test_loop_kernels_give_numpys_bits():
     magnitude, the line search's trial point, the QP's row bounds, the
     stacked bounds and their scales, the complementarity measure, the
     largest bound violation, the Lagrangian's gradient and the linearised
-    rows' violation, each
-    a numba kernel, against numpy: the same bits, so the kernels leave the
-    iterates as they were (the violation's sum is numpy's pairwise
-    summation, whose blocks change at 8 and 128 entries)."""
+    rows' violation, each a numba kernel, against numpy: the same bits, so
+    the kernels leave the iterates as they were (the violation's sum is
+    numpy's pairwise summation, whose blocks change at 8 and 128 entries)."""
     rng = np.random.default_rng(3)
     for m in (1, 7, 8, 9, 34, 127, 128, 129, 300):
         n = 16
@@ -599,6 +598,7 @@ def test_loop_kernels_give_numpys_bits():
         bad[n // 2] = np.nan
         assert not sqp._bounds_kernel(cl, cu, bad, bu, lo, hi, isl, isu, eq)
         assert not sqp._bounds_kernel(cl, cu, bu + 1.0, bu, lo, hi, isl, isu, eq)
+
 
 def test_an_evaluation_is_finite_only_if_every_entry_is():
     g, c, jd = np.ones(3), np.ones(2), np.ones(4)

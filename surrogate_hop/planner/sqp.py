@@ -253,6 +253,7 @@ from .qpcheck import (active_set_solve, dense_jacobian, load_kernels as load_qp_
 from .dualqp import (FAILED as DUAL_FAILED, INFEASIBLE as DUAL_INFEASIBLE,
                      SOLVED as DUAL_SOLVED, dual_active_set_solve,
                      load_kernels as load_dual_kernels)
+from .spectrum import floor_spectrum
 
 # --- OSQP -------------------------------------------------------------------
 # osqp >= 1.0 setting names (0.6 called polishing "polish").  The SQP's
@@ -539,8 +540,9 @@ def _convexify(H, jd, jac_rows, jac_cols, eq_mask, rho, curvature_floor, B):
     ``(H + H')/2 + rho J_E' J_E`` (J_E the rows of ``eq_mask``; rho grows
     tenfold from the given value until the spectrum's least eigenvalue
     reaches the floor, up to AUGMENT_RHO_MAX), then every eigenvalue's
-    magnitude floored at ``max(EIG_FLOOR max|lambda|, curvature_floor)``.
-    Returns the rho used. (EIG_FLOOR and AUGMENT_RHO_MAX are read when numba
+    magnitude floored at ``max(EIG_FLOOR max|lambda|, curvature_floor)``
+    (:func:`.spectrum.floor_spectrum`, which finds only the eigenvectors
+    that change). Returns the rho used. (EIG_FLOOR and AUGMENT_RHO_MAX are read when numba
     compiles the kernel.)
     """
     n = H.shape[0]
@@ -554,14 +556,10 @@ def _convexify(H, jd, jac_rows, jac_cols, eq_mask, rho, curvature_floor, B):
     has_eq = eq_mask.any()
     while True:
         Ht = Hs + rho * JtJ if has_eq else Hs
-        lam, V = np.linalg.eigh(Ht)
-        floor = max(EIG_FLOOR * np.max(np.abs(lam)), curvature_floor)
-        if lam[0] >= floor or not has_eq or rho >= AUGMENT_RHO_MAX:
+        lam_min, floor = floor_spectrum(Ht, EIG_FLOOR, curvature_floor, B)
+        if lam_min >= floor or not has_eq or rho >= AUGMENT_RHO_MAX:
             break
         rho *= 10.0
-    for i in range(n):
-        lam[i] = max(abs(lam[i]), floor)
-    B[...] = (V * lam) @ V.T
     return rho
 
 

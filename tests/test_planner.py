@@ -1,6 +1,7 @@
 """The horizon NLP's derivatives, the Newton-SQP on it, and whole runs with
 the exact-map planner (the surrogate planner is exercised where the shipped
 surrogate exists)."""
+import gc
 import subprocess
 import sys
 
@@ -297,6 +298,18 @@ def test_warm_up_leaves_the_runs_after_it_unchanged():
     assert len(after) == len(before) > 0
     for a, b in zip(after, before):
         assert a["control"] == b["control"] and a["next_apex"] == b["next_apex"]
+
+
+def test_warm_up_takes_the_objects_alive_out_of_the_collectors_generations():
+    """A full collection after the warm-up does not walk what was alive
+    before it: the warm-up freezes it (gc.freeze)."""
+    alive = []
+    alive.append(alive)        # a container the collector tracks
+    gc.unfreeze()
+    assert any(o is alive for o in gc.get_objects())
+    warm_up(make_model("surrogate"))
+    assert gc.get_freeze_count() > 0
+    assert not any(o is alive for o in gc.get_objects())
 
 
 def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():

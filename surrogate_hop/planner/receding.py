@@ -1,6 +1,7 @@
 """The receding-horizon loop: replan at every apex, check the first step on
 the exact map, execute it on the exact map, repeat until x >= D.
 """
+import gc
 import math
 from dataclasses import dataclass, field
 
@@ -118,7 +119,15 @@ def warm_up(model, limits=None):
     warm-up that time lands in the run's replans. The exact map of the
     check and the plant is run once too (its compilation, about 8 s on a
     fresh install, would stall the first step). A hopper would do this
-    before its first apex. Nothing carries over into later planners."""
+    before its first apex. Nothing carries over into later planners.
+
+    Last, the objects alive by then (numba's dispatchers and types, the
+    modules: about 140,000) are moved out of the garbage collector's
+    generations (``gc.freeze``). A full collection walks every object it
+    tracks: after a warm-up it took 60-100 ms, and fell inside a replan once
+    in about 30 runs; with the frozen objects left out it takes under 1 ms.
+    Frozen objects are still freed when their last reference goes; only
+    cycles among them are never collected."""
     from ..terrain import Terrain
     terr = Terrain.flat()
     goal = (START["xd"], START["y"], START["y"])
@@ -130,6 +139,7 @@ def warm_up(model, limits=None):
     sqp.load_kernels()   # the restoration QP's kernels, if these plans needed none
     exact.step(np.array([START["x"], START["xd"], START["y"]]),
                np.array([np.radians(15.0), 1.0, 1.0]), terr)
+    gc.freeze()
 
 
 def step_record(z0, res, plan_time, check, planner_N):

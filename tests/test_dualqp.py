@@ -86,6 +86,51 @@ def test_agrees_with_osqp_on_random_qps():
     assert solved > 30 and infeasible > 30
 
 
+def test_agrees_with_osqp_where_bounds_fix_variables():
+    """Variable bounds with l = u are equality rows too (added with the
+    others, before any inequality)."""
+    solved = 0
+    for seed in range(60):
+        qp = random_qp(1000 + seed)
+        n, m = qp["q"].size, qp["l"].size - qp["q"].size
+        rng = np.random.default_rng(seed)
+        fixed = m + np.flatnonzero(rng.random(n) < 0.3)
+        qp["l"][fixed] = qp["u"][fixed] = rng.uniform(-1.0, 1.0, fixed.size)
+        verdict, x, _ = call(qp)
+        ref = osqp_solve(qp)
+        if ref.info.status_val == osqp.SolverStatus.OSQP_SOLVED:
+            assert verdict == SOLVED, seed
+            np.testing.assert_allclose(x, ref.x, atol=1e-6 * (1 + np.abs(ref.x).max()))
+            np.testing.assert_allclose(x[fixed - m], qp["l"][fixed], atol=1e-12)
+            solved += 1
+        else:
+            assert verdict == INFEASIBLE, seed
+    assert solved > 15
+
+
+def test_equality_rows_and_fixed_variables_give_the_kkt_solution():
+    """Rows x0 + x1 = 1 and x2 = 0.3 and the bound x2 = 0.3 (implied by the
+    row before it): the solution of the KKT system of the two rows."""
+    rng = np.random.default_rng(7)
+    n = 4
+    M = rng.normal(size=(n, n))
+    P, q = M @ M.T + np.eye(n), rng.normal(size=n)
+    A = np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    b = np.array([1.0, 0.3])
+    kkt = np.block([[P, A.T], [A, np.zeros((2, 2))]])
+    want = np.linalg.solve(kkt, np.concatenate([-q, b]))[:n]
+    rows, cols = np.nonzero(A)
+    l = np.concatenate([b, [-10.0, -10.0, 0.3, -10.0]])
+    u = np.concatenate([b, [10.0, 10.0, 0.3, 10.0]])
+    qp = dict(P=np.triu(P), q=q, jd=A[rows, cols], rows=rows.astype(np.int64),
+              cols=cols.astype(np.int64), l=l, u=u)
+    verdict, x, y = call(qp)
+    assert verdict == SOLVED
+    np.testing.assert_allclose(x, want, atol=1e-12)
+    # stationarity: P x + q + A' y_rows + y_bounds = 0
+    np.testing.assert_allclose(P @ x + q + A.T @ y[:2] + y[2:], 0.0, atol=1e-12)
+
+
 def test_only_the_upper_triangle_of_p_is_read():
     qp = qp_with_known_solution(1)
     garbage = np.triu(qp["P"]) + np.tril(np.full_like(qp["P"], 1e3), -1)

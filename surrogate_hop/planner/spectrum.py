@@ -22,7 +22,8 @@ the classical way (Golub and Van Loan, *Matrix Computations*, 4th ed.,
 1. a Householder reduction ``A = Q T Q'``, ``T`` tridiagonal,
    ``Q = H_0 H_1 ... H_{n-3}``, ``H_k = I - tau_k v_k v_k'``;
 2. ``T``'s eigenvalues by the implicit QL method with Wilkinson's shift,
-   without the eigenvectors (``O(n^2)`` instead of ``O(n^3)``);
+   without the eigenvectors (``O(n^2)`` instead of ``O(n^3)``), on ``T``
+   reversed, whose small end is then where QL deflates;
 3. for each eigenvalue below the floor, an eigenvector of ``T`` by inverse
    iteration (Gaussian elimination with partial pivoting of ``T - lambda I``),
    orthogonalised against the ones before it so that a cluster of eigenvalues
@@ -47,7 +48,7 @@ import numpy as np
 from numba import njit
 
 EPS = np.finfo(float).eps
-QL_SWEEPS = 60            # QL sweeps allowed per eigenvalue (2.3 on the planner's Hessians)
+QL_SWEEPS = 60            # QL sweeps allowed per eigenvalue (about 2 on the planner's Hessians)
 INVERSE_SWEEPS = 3        # inverse-iteration solves per eigenvector
 RESIDUAL_TOL = 1e-10      # ||T y - rho y|| / max|lambda| accepted for an eigenvector
 
@@ -309,7 +310,15 @@ def floor_spectrum_with(A, floor_rel, floor_abs, B, max_sweeps):
     d, e, tau, p = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     V = np.empty((n, n))
     tridiagonalise(W, d, e, V, tau, p)
-    lam, e_work = d.copy(), e.copy()
+    # The reduction leaves T graded, large at the top and small at the
+    # bottom (on the planner's Hessians, every one); QL deflates from the
+    # top and converges faster from the small end, so it runs on T
+    # reversed (Golub and Van Loan 8.3.6; LAPACK's dsteqr chooses so
+    # too): 13 us -> 9 us at n = 24. The eigenvalues are the same.
+    lam, e_work = d[::-1].copy(), np.empty(n)
+    for i in range(n - 1):
+        e_work[i] = e[n - 2 - i]
+    e_work[n - 1] = 0.0
     if not tridiagonal_eigenvalues(lam, e_work, max_sweeps):
         lam_min, floor = _floor_full(A, floor_rel, floor_abs, B)
         return lam_min, floor, FULL

@@ -66,6 +66,17 @@ VIOLATION_SHARE = 0.1
 
 
 @njit(cache=True)
+def _norm2(a, b):
+    """``sqrt(a^2 + b^2)``, as ``math.hypot`` but without its care for
+    overflow unless the squares underflow (hypot costs 20-40 ns a call, a
+    third of a restoration QP's time in its rotations)."""
+    h = math.sqrt(a * a + b * b)
+    if h < 1e-150:
+        return math.hypot(a, b)
+    return h
+
+
+@njit(cache=True)
 def _normal(J, i, sign, out):
     """``sign`` times row ``i`` of ``A = [J; I]``, into ``out``."""
     m, n = J.shape
@@ -107,7 +118,7 @@ def _drop(T, R, active, sign, mult, n_active, k):
         a, b = R[j, j], R[j + 1, j]
         if b == 0.0:
             continue
-        h = math.hypot(a, b)
+        h = _norm2(a, b)
         c, s = a / h, b / h
         for col in range(j, n_active):
             ra, rb = R[j, col], R[j + 1, col]
@@ -419,7 +430,7 @@ def dual_active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, tol, max_changes,
                 for j in range(n - 1, n_active, -1):
                     if d[j] == 0.0:
                         continue
-                    h = math.hypot(d[j - 1], d[j])
+                    h = _norm2(d[j - 1], d[j])
                     c, s = d[j - 1] / h, d[j] / h
                     d[j - 1], d[j] = h, 0.0
                     _rotate(T, j - 1, j, c, s)

@@ -160,9 +160,9 @@ def test_clearance_counts_only_tops_that_can_lie_under_the_fall():
 
 
 def test_first_foothold_range_gives_the_bits_of_its_numpy_form():
-    """The reach of the first foothold, on Python floats, is the numpy
-    arithmetic it replaced to the last bit (the sequences, and so every
-    start, depend on it)."""
+    """The reach of the first foothold (a kernel's scalar arithmetic) is
+    the numpy arithmetic it replaced to the last bit (the sequences, and
+    so every start, depend on it)."""
     rng = np.random.default_rng(3)
     th = np.linspace(LIM.theta[0], LIM.theta[1], 7)
     cos_th, sin_th = np.cos(th), np.sin(th)
@@ -200,6 +200,75 @@ def test_regions_of_a_view_answer_as_the_view_does():
                             for m in mid]]
         assert np.array_equal(regs.clearances(seq, 3.0)[:, 0], tops[:, 0])
     assert regs.sequence_of([safe[0, 0] - 0.1]) is None
+
+
+def _sequences_by_recursion(safe, reach, N, x_last, spacing):
+    """The sequence search written plainly (the kernel's reference): every
+    nondecreasing sequence of intervals, the ranges cut forward by the
+    reach and the spacing, the search along a sequence stopped at the
+    first interval beyond the spacing, then the backward pass."""
+    found = []
+
+    def extend(seq, ranges):
+        if len(seq) == N:
+            if ranges[-1][1] >= x_last:
+                r = [list(pair) for pair in ranges]
+                for i in range(N - 2, -1, -1):
+                    r[i][0] = max(r[i][0], r[i + 1][0] - spacing[1])
+                    r[i][1] = min(r[i][1], r[i + 1][1] - spacing[0])
+                if all(lo <= hi for lo, hi in r):
+                    found.append((tuple(seq), r))
+            return
+        for k in range(seq[-1] if seq else 0, len(safe)):
+            a, b = safe[k]
+            if not seq:
+                if reach[k] is None:
+                    continue
+                lo, hi = max(a, reach[k][0]), min(b, reach[k][1])
+            else:
+                lo, hi = max(a, ranges[-1][0] + spacing[0]), min(b, ranges[-1][1] + spacing[1])
+            if lo <= hi:
+                extend(seq + [k], ranges + [(lo, hi)])
+            if seq and a > ranges[-1][1] + spacing[1]:
+                break
+
+    extend([], [])
+    return found
+
+
+def test_the_sequence_search_finds_what_plain_recursion_finds():
+    """On random intervals, reaches and lengths, the kernel keeps the same
+    sequences with the same ranges, to the bit; with too little room it
+    says so (-1) instead of returning part of them."""
+    rng = np.random.default_rng(11)
+    spacing, v_range = regions.FOOT_SPACING, (0.05, 4.0)
+    overflowed = unreachable = 0
+    for trial in range(600):
+        K = int(rng.integers(1, 9))
+        edges = np.cumsum(rng.uniform(0.2, 1.5, 2 * K))
+        safe = edges.reshape(K, 2)
+        heights = rng.choice([-0.2, 0.0, 0.2, 0.6], K)     # 0.6: out of reach at times
+        z0 = np.array([rng.uniform(-1.0, 1.0), rng.uniform(0.8, 1.6), rng.uniform(0.9, 1.3)])
+        reach = [regions.first_foothold_range(z0, h, LIM, v_range) for h in heights]
+        N = int(rng.integers(1, 6))
+        x_last = float(rng.uniform(0.0, edges[-1]))
+        want = _sequences_by_recursion(safe.tolist(), reach, N, x_last, spacing)
+        cap = 64 if trial % 2 else 2
+        seqs, ranges = np.empty((cap, N), dtype=np.int64), np.empty((cap, N, 2))
+        cos_th, sin_th = regions._theta_grid(*LIM.theta)
+        count = regions._sequences_kernel(safe, heights, z0, cos_th, sin_th,
+                                          0.5 * v_range[0] ** 2, 0.5 * v_range[1] ** 2, N,
+                                          x_last, *spacing, seqs, ranges)
+        unreachable += reach.count(None)
+        if len(want) > cap:
+            assert count == -1
+            overflowed += 1
+            continue
+        assert count == len(want)
+        for i, (seq, r) in enumerate(want):
+            assert tuple(seqs[i]) == seq
+            assert ranges[i].tolist() == r
+    assert overflowed > 10 and unreachable > 10
 
 
 def test_a_capped_multi_start_keeps_the_sequences_nearest_an_even_gait(monkeypatch):

@@ -54,27 +54,34 @@ def block_tops_of(view, intervals):
 
 @lru_cache(maxsize=8)
 def _theta_grid(theta_lo, theta_hi):
-    """cos and sin of the seven leg angles first_foothold_range tries, as
-    lists of the floats numpy gives."""
+    """cos and sin of the seven leg angles first_foothold_range tries."""
     th = np.linspace(theta_lo, theta_hi, 7)
-    return np.cos(th).tolist(), np.sin(th).tolist()
+    return np.cos(th), np.sin(th)
+
+
+@njit(cache=True)
+def _first_reach(x0, xd0, y0, height, cos_th, sin_th, drop_min, drop_max):
+    """:func:`first_foothold_range`'s arithmetic; (NaN, NaN) for None."""
+    lo, hi = np.inf, -np.inf
+    for j in range(cos_th.size):
+        drop = y0 - height - cos_th[j]
+        if drop > drop_min:
+            x = x0 + xd0 * math.sqrt(2 * min(drop, drop_max)) + sin_th[j]
+            lo, hi = min(lo, x), max(hi, x)
+    if lo > hi:
+        return np.nan, np.nan
+    return lo - 0.05, hi + 0.05
 
 
 def first_foothold_range(z0, height, limits, v_range):
     """Where the first foot can land on a top at ``height``, from apex z0:
-    the reach of the seven leg angles of :func:`_theta_grid`, each from the
-    touchdown speed its drop gives (capped at the domain's), widened by
-    0.05; None if no angle leaves the foot a drop. (Python floats: the
-    numpy form of the same arithmetic cost 10 us a call in dispatch.)"""
-    x0, xd0, y0 = (float(v) for v in z0)
+    the reach of seven leg angles evenly over ``limits.theta``, each from
+    the touchdown speed its drop gives (capped at the domain's), widened by
+    0.05; None if no angle leaves the foot a drop."""
     cos_th, sin_th = _theta_grid(*limits.theta)
-    drop_min, drop_max = 0.5 * v_range[0] ** 2, 0.5 * v_range[1] ** 2
-    reach = [x0 + xd0 * math.sqrt(2 * min(drop, drop_max)) + s
-             for drop, s in ((y0 - height - c, s) for c, s in zip(cos_th, sin_th))
-             if drop > drop_min]
-    if not reach:
-        return None
-    return min(reach) - 0.05, max(reach) + 0.05
+    lo, hi = _first_reach(float(z0[0]), float(z0[1]), float(z0[2]), float(height),
+                          cos_th, sin_th, 0.5 * v_range[0] ** 2, 0.5 * v_range[1] ** 2)
+    return None if math.isnan(lo) else (lo, hi)
 
 
 def even_footholds(x0, x_end, N):
@@ -87,6 +94,101 @@ def off_gait(ideal, ranges):
     """How far a sequence's foothold ranges lie from the ideal footholds:
     the sum of each one's distance to its range (0 inside it)."""
     return sum(max(lo - x, x - hi, 0.0) for x, (lo, hi) in zip(ideal, ranges))
+
+
+@njit(cache=True)
+def _sequences_kernel(safe, heights, z0, cos_th, sin_th, drop_min, drop_max, N, x_last,
+                      spacing_lo, spacing_hi, seqs, ranges):
+    """The sequences of N safe intervals that the footholds can visit.
+
+    Depth first, in the order of the interval indices, which never decrease
+    along a sequence (two footholds may share an interval). The first
+    foothold's range is its interval cut to ``reach``; each next one's is
+    its interval cut to the last range shifted by the spacing limits, and
+    the search along a sequence stops at the first interval beyond that
+    shift. A complete sequence must reach ``x_last``; then a backward pass
+    cuts each range to where the next foothold stays within the spacing,
+    and the sequence is kept if no range is empty.
+
+    Parameters
+    ----------
+    safe : ndarray, shape (K, 2)
+        The safe intervals, sorted.
+    heights : ndarray, shape (K,)
+        The height of the block top under each.
+    z0, cos_th, sin_th, drop_min, drop_max
+        The apex and what :func:`first_foothold_range` reads of the limits
+        and the domain: the first foothold's reach onto each top.
+    seqs : ndarray of int64, shape (cap, N)
+    ranges : ndarray, shape (cap, N, 2)
+        Receive the kept sequences (lexicographic order) and their ranges.
+
+    Returns
+    -------
+    int
+        The number kept, or -1 if more than ``cap`` (nothing is then valid).
+    """
+    K = safe.shape[0]
+    cap = seqs.shape[0]
+    reach = np.empty((K, 2))
+    for k in range(K):
+        reach[k, 0], reach[k, 1] = _first_reach(z0[0], z0[1], z0[2], heights[k], cos_th,
+                                                sin_th, drop_min, drop_max)
+    seq = np.empty(N, dtype=np.int64)
+    lo = np.empty(N)
+    hi = np.empty(N)
+    nxt = np.zeros(N, dtype=np.int64)   # the next interval to try at each depth
+    count = 0
+    d = 0
+    while d >= 0:
+        descended = False
+        while nxt[d] < K:
+            k = nxt[d]
+            a, b = safe[k, 0], safe[k, 1]
+            if d == 0:
+                ok = not math.isnan(reach[k, 0])
+                lo_k, hi_k = (max(a, reach[k, 0]), min(b, reach[k, 1])) if ok else (0.0, -1.0)
+            else:
+                lo_k, hi_k = max(a, lo[d - 1] + spacing_lo), min(b, hi[d - 1] + spacing_hi)
+            if lo_k <= hi_k:
+                seq[d], lo[d], hi[d] = k, lo_k, hi_k
+                if d + 1 < N:
+                    nxt[d + 1] = k
+                    d += 1
+                    descended = True
+                    break
+                if hi_k >= x_last:
+                    if count == cap:
+                        return -1
+                    for i in range(N):
+                        seqs[count, i] = seq[i]
+                        ranges[count, i, 0] = lo[i]
+                        ranges[count, i, 1] = hi[i]
+                    # backward pass: room for the next foothold
+                    ok = True
+                    for i in range(N - 2, -1, -1):
+                        ranges[count, i, 0] = max(ranges[count, i, 0],
+                                                  ranges[count, i + 1, 0] - spacing_hi)
+                        ranges[count, i, 1] = min(ranges[count, i, 1],
+                                                  ranges[count, i + 1, 1] - spacing_lo)
+                    for i in range(N):
+                        ok = ok and ranges[count, i, 0] <= ranges[count, i, 1]
+                    if ok:
+                        count += 1
+            if d > 0 and a > hi[d - 1] + spacing_hi:
+                nxt[d] = K
+            else:
+                nxt[d] += 1
+        if descended:
+            continue
+        # depth d is done: back to the interval tried at the depth above
+        d -= 1
+        if d >= 0:
+            if d > 0 and safe[nxt[d], 0] > hi[d - 1] + spacing_hi:
+                nxt[d] = K
+            else:
+                nxt[d] += 1
+    return count
 
 
 class Regions:
@@ -106,65 +208,37 @@ class Regions:
         self.safe = self._safe.tolist()
         self.tops = block_tops_of(view, self._safe).tolist() if self.safe else []
         self.right_ends = view.blocks[:, 1:].tolist()   # (x_right, height) of each block
-        self._reach = {}
+        self._heights = np.array([top[2] for top in self.tops])
         self._clearance = {}
+        self._found = {}   # the search's output buffers, by N
 
     def sequences(self, z0, N, x_end, limits, v_range):
         """See :func:`sequences`."""
-        safe = self.safe
-        if not safe:
+        if not self.safe:
             return []
-        heights = [top[2] for top in self.tops]
-        # first-foothold reach by the height of the top, shared by the calls
-        # from the same apex (a replan's values of N)
-        reach_at = self._reach.setdefault(
-            (*(float(v) for v in z0), *limits.theta, *(float(v) for v in v_range)), {})
-        spacing_lo, spacing_hi = FOOT_SPACING
+        cos_th, sin_th = _theta_grid(*limits.theta)
         x_last = x_end - LAST_FOOT_TO_APEX[1]   # the last apex reaches x_end
-        found = []
-
-        def extend(seq, ranges):
-            i = len(seq)
-            if i == N:
-                if ranges[-1][1] >= x_last:
-                    found.append((tuple(seq), ranges))
-                return
-            start = seq[-1] if seq else 0
-            for k in range(start, len(safe)):
-                a, b = safe[k]
-                if i == 0:
-                    if heights[k] not in reach_at:
-                        reach_at[heights[k]] = first_foothold_range(z0, heights[k], limits,
-                                                                    v_range)
-                    reach = reach_at[heights[k]]
-                    if reach is None:
-                        continue
-                    lo, hi = max(a, reach[0]), min(b, reach[1])
-                else:
-                    plo, phi = ranges[-1]
-                    lo, hi = max(a, plo + spacing_lo), min(b, phi + spacing_hi)
-                if lo <= hi:
-                    extend(seq + [k], ranges + [(lo, hi)])
-                if ranges and a > ranges[-1][1] + spacing_hi:
-                    break
-
-        extend([], [])
-        pruned = []
-        for seq, ranges in found:
-            r = [list(pair) for pair in ranges]
-            for i in range(N - 2, -1, -1):  # backward pass: room for the next foothold
-                r[i][0] = max(r[i][0], r[i + 1][0] - spacing_hi)
-                r[i][1] = min(r[i][1], r[i + 1][1] - spacing_lo)
-            if all(lo <= hi for lo, hi in r):
-                pruned.append((seq, np.array(r)))
-        if len(pruned) > MAX_SEQUENCES:
+        while True:
+            seqs, ranges = self._found.get(N) or (np.empty((256, N), dtype=np.int64),
+                                                  np.empty((256, N, 2)))
+            count = _sequences_kernel(self._safe, self._heights, np.asarray(z0, dtype=float),
+                                      cos_th, sin_th, 0.5 * v_range[0] ** 2,
+                                      0.5 * v_range[1] ** 2, N, x_last, *FOOT_SPACING,
+                                      seqs, ranges)
+            if count >= 0:
+                self._found[N] = seqs, ranges
+                break
+            self._found[N] = (np.empty((4 * seqs.shape[0], N), dtype=np.int64),
+                              np.empty((4 * seqs.shape[0], N, 2)))
+        found = [(tuple(seqs[i].tolist()), ranges[i].copy()) for i in range(count)]
+        if count > MAX_SEQUENCES:
             # the ones nearest an even gait: footholds spread evenly over
             # the preview, where the cold start puts them
             ideal = even_footholds(float(z0[0]), x_end, N)
-            pruned.sort(key=lambda item: off_gait(ideal, item[1]))
-            del pruned[MAX_SEQUENCES:]
-        pruned.sort(key=lambda s: s[0])
-        return pruned
+            found.sort(key=lambda item: off_gait(ideal, item[1].tolist()))
+            del found[MAX_SEQUENCES:]
+            found.sort(key=lambda item: item[0])
+        return found
 
     def cold_start(self, z0, N, x_end, ranges, v_range, final_state=None):
         """See :func:`cold_start`."""

@@ -235,6 +235,12 @@ def compare(terrains=DEFAULT_TERRAINS, scipy_replan_count=SCIPY_REPLANS, progres
             "scipy_replans": scipy_replans(scipy_replan_count, progress=progress) if scipy_replan_count else []}
 
 
+def _ms(seconds):
+    """A time in milliseconds to two or three significant digits."""
+    v = 1e3 * seconds
+    return f"{v:.2f} ms" if v < 1 else f"{v:.1f} ms" if v < 10 else f"{v:.0f} ms"
+
+
 def format_tables(result):
     """The printed report (markdown tables)."""
     out = ["Step map: error on fresh exact samples (where the planner may use the models) "
@@ -252,7 +258,7 @@ def format_tables(result):
         vs = "-" if r["mcot_vs_exact"] is None else f"{100 * r['mcot_vs_exact']:+.2f}%"
         out.append(f"| {r['terrain']} | {r['seed']} | {r['planner']} | "
                    f"{r['arrived'] if r['arrived'] else r['status']} | {r['steps']} | {r['mcot']:.4f} | {vs} | "
-                   f"{1e3 * r['replan_median_s']:.0f} ms | {1e3 * r['replan_p99_s']:.0f} ms | "
+                   f"{_ms(r['replan_median_s'])} | {_ms(r['replan_p99_s'])} | "
                    f"{r['repairs']} | {r['exact_steps_per_replan']:.1f} |")
     if result["scipy_replans"]:
         out += ["", "Plain scipy (SLSQP on solve_ivp, one start) against this package's replan, same apex",
@@ -261,7 +267,7 @@ def format_tables(result):
         for r in result["scipy_replans"]:
             out.append(f"| {r['apex'][0]:.2f} | {r['N']} | {r['scipy_time_s']:.1f} s | "
                        f"{r['scipy_cost']:.4f} ({'ok' if r['scipy_success'] else 'not converged'}) | "
-                       f"{1e3 * r['exact_planner_time_s']:.0f} ms | {1e3 * r['surrogate_planner_time_s']:.0f} ms | "
+                       f"{_ms(r['exact_planner_time_s'])} | {_ms(r['surrogate_planner_time_s'])} | "
                        f"{r['scipy_time_s'] / r['surrogate_planner_time_s']:.0f} |")
     return "\n".join(out)
 

@@ -534,7 +534,8 @@ def test_loop_kernels_give_numpys_bits():
     magnitude, the line search's trial point, the QP's row bounds, the
     stacked bounds and their scales, the complementarity measure, the
     largest bound violation, the Lagrangian's gradient and the linearised
-    rows' violation, each a numba kernel, against numpy: the same bits, so
+    rows' violation, each a numba kernel (and the loop's two calls that
+    fuse several), against numpy: the same bits, so
     the kernels leave the iterates as they were (the violation's sum is
     numpy's pairwise summation, whose blocks change at 8 and 128 entries)."""
     rng = np.random.default_rng(3)
@@ -594,6 +595,18 @@ def test_loop_kernels_give_numpys_bits():
         work = np.empty(m)
         assert sqp._model_violation(jd, rows, cols, c, p, cl, cu, work) == np.add.reduce(
             np.maximum(np.maximum(cl - (c + jp), (c + jp) - cu), 0.0))
+        # the loop's two fused calls: the same numbers as the parts, and numpy's
+        jty2, grad2 = np.empty(n), np.empty(n)
+        measures = sqp._qp_measures(jd, rows, cols, g, c, p, y, cl, cu, jty2, grad2, work)
+        assert measures == (stat, sqp._model_violation(jd, rows, cols, c, p, cl, cu, work),
+                            abs(p).max(), abs(y[:m]).max())
+        assert np.array_equal(jty2, jty) and np.array_equal(grad2, grad)
+        step, p_ws = rng.normal(size=n), np.empty(n)
+        x_new = p + 1e-3 * step
+        accepted = sqp._accepted_measures(jd, rows, cols, g, y, c, x_new, p, step, 0.3, cl,
+                                          cu, iscale_l, iscale_u, jty2, grad2, p_ws)
+        assert accepted == (stat, rel, abs(x_new - p).max())
+        assert np.array_equal(p_ws, (1.0 - 0.3) * step)
         bad = bl.copy()
         bad[n // 2] = np.nan
         assert not sqp._bounds_kernel(cl, cu, bad, bu, lo, hi, isl, isu, eq)

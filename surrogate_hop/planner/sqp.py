@@ -671,6 +671,40 @@ def _model_violation(jd, jac_rows, jac_cols, c, p, cl, cu, work):
 
 
 @njit(cache=True)
+def _qp_measures(jd, jac_rows, jac_cols, g, c, p, y, cl, cu, jty, grad, work):
+    """What the SQP loop reads off a QP's step ``p`` and multipliers ``y``
+    at its point (one call for four kernels' results, each with their bits):
+    ``max |grad L|`` (``jty`` and ``grad`` filled as by
+    :func:`_lagrangian_gradient`), the l1 violation of the linearised rows
+    (:func:`_model_violation`), ``max |p|`` and ``max |y_c|``."""
+    stat = _lagrangian_gradient(jd, jac_rows, jac_cols, g, y, jty, grad)
+    viol_model = _model_violation(jd, jac_rows, jac_cols, c, p, cl, cu, work)
+    return stat, viol_model, _abs_max(p), _abs_max(y[:c.size])
+
+
+@njit(cache=True)
+def _accepted_measures(jd, jac_rows, jac_cols, g, y, c, x_new, x, p, alpha, cl, cu,
+                       cl_iscale, cu_iscale, jty, grad, p_ws):
+    """What the SQP loop reads off an accepted step, at the new point:
+    ``max |grad L|`` (:func:`_lagrangian_gradient`), the relative
+    feasibility (:func:`_feasibility_kernel`) and ``max |x_new - x|``, and
+    ``p_ws = (1 - alpha) p``, the part of the step the linear model says
+    remains (each as numpy rounds it)."""
+    stat = _lagrangian_gradient(jd, jac_rows, jac_cols, g, y, jty, grad)
+    feas = _feasibility_kernel(cl, cu, cl_iscale, cu_iscale, c)
+    dx = 0.0
+    for i in range(x.size):
+        v = abs(x_new[i] - x[i])
+        if v > dx or v != v:
+            dx = v
+            if v != v:
+                break
+    for i in range(p.size):
+        p_ws[i] = (1.0 - alpha) * p[i]
+    return stat, feas, dx
+
+
+@njit(cache=True)
 def _step_bounds_kernel(cl, cu, xl, xu, c, x, l, u):
     """``l = (cl - c, xl - x)``, ``u = (cu - c, xu - x)``: the QP's row
     bounds for a step from ``x`` (as numpy's four subtractions round them)."""
@@ -1268,15 +1302,16 @@ class SQPSolver:
         """
         return _complementarity_kernel(self._lo, self._hi, c, x, y)
 
-    def _kkt_test(self, x, c, stat, y):
+    def _kkt_test(self, x, c, stat, y, feas):
         """Convergence test at ``(x, y)``, ``stat`` the largest magnitude of
-        the Lagrangian's gradient there (:meth:`_lagrangian`); cheapest
+        the Lagrangian's gradient there (:meth:`_lagrangian`) and ``feas``
+        the point's relative feasibility (:meth:`_feasibility`); cheapest
         measure first.
 
         On success the (stationarity, complementarity) pair is kept in
         ``self._passed`` for the result, so it is not computed twice.
         """
-        if stat > self.tol_opt or self._feasibility(c) > self.tol_feas:
+        if stat > self.tol_opt or feas > self.tol_feas:
             return False
         comp = self._complementarity(x, c, y)
         if comp > self.tol_opt:
@@ -1664,7 +1699,8 @@ class SQPSolver:
 
         f, g, c, jd = self._evaluate(x, at_start=True)
         viol = self._violation_l1(c)
-        converged = self._kkt_test(x, c, self._lagrangian(jd, g, y)[1], y)
+        feas = self._feasibility(c)     # of the current point, kept with it
+        converged = self._kkt_test(x, c, self._lagrangian(jd, g, y)[1], y, feas)
         status = "converged" if converged else None
         p_ws = np.zeros(n)
         mu = 0.0
@@ -1684,13 +1720,13 @@ class SQPSolver:
                 status = "max_iter"
                 break
             if (self.abandon is not None and iterations >= self.abandon[0]
-                    and self._feasibility(c) > self.abandon[1]):
+                    and feas > self.abandon[1]):
                 # a multi-start can afford to drop a start that is still far
                 # from feasible after this many iterations
                 status = "abandoned"
                 break
             if (self.cost_ceiling is not None and iterations >= CEILING_AFTER
-                    and f > self.cost_ceiling and self._feasibility(c) > DOMINATED_FEAS):
+                    and f > self.cost_ceiling and feas > DOMINATED_FEAS):
                 status = "unpromising"
                 break
             iterations += 1
@@ -1736,18 +1772,17 @@ class SQPSolver:
                 if not restoring:
                     self._y_last = y_ws = yq
                 qp_solved = self._qp_solved   # (a second-order correction's QP resets it)
-                yq_c = yq[:m]
+                jty = np.empty(n)
+                stat, viol_model, p_max, y_max = _qp_measures(
+                    jd, self._jac_rows, self._jac_cols, g, c, p, yq, self._cl, self._cu,
+                    jty, self._grad_work, self._row_work)
                 # KKT test at the current point with the new multipliers (a
                 # restoration step is taken only at an infeasible point).
-                if not restoring:
-                    jty, stat = self._lagrangian(jd, g, yq)
-                    if self._kkt_test(x, c, stat, yq):
-                        y = yq
-                        status = "converged"
-                        break
-                viol_model = _model_violation(jd, self._jac_rows, self._jac_cols, c, p,
-                                              self._cl, self._cu, self._row_work)
-                if restoring and (_abs_max(p) <= tol_step or
+                if not restoring and self._kkt_test(x, c, stat, yq, feas):
+                    y = yq
+                    status = "converged"
+                    break
+                if restoring and (p_max <= tol_step or
                                   viol_model > (1.0 - RESTORATION_STATIONARY) * viol):
                     # The violation's linearisation is stationary (its
                     # gradient vanishes, say). A multi-start drops the
@@ -1759,23 +1794,20 @@ class SQPSolver:
                     stage = _HOLD
                     matrices = True
                     continue
-                if _abs_max(p) <= tol_step:
+                if p_max <= tol_step:
                     y = yq
                     self._passed = None    # measures not computed: see below
-                    status = ("converged" if self._feasibility(c) <= self.tol_feas
-                              else "infeasible")
+                    status = "converged" if feas <= self.tol_feas else "infeasible"
                     break
                 gp = float(g.dot(p))
                 dominance_test = (self.cost_bound is not None and qp_solved and not restoring
-                                  and self._feasibility(c) <= DOMINATED_FEAS)
+                                  and feas <= DOMINATED_FEAS)
                 curv = (float(p.dot(self._B.dot(p))) if viol > 0.0 or dominance_test
                         else 0.0)   # the model's curvature along p, where it is needed
                 if dominance_test and f + min(gp + 0.5 * curv, 0.0) > self.cost_bound:
                     status = "dominated"
                     break
-                mu_needed = ((1.0 + MERIT_MARGIN_REL)
-                             * (_abs_max(yq_c) if m else 0.0)
-                             + MERIT_MARGIN_ABS)
+                mu_needed = (1.0 + MERIT_MARGIN_REL) * y_max + MERIT_MARGIN_ABS
                 if viol > 0.0:
                     # Nocedal & Wright (18.36): a penalty large enough that
                     # the model's decrease of the violation outweighs the
@@ -1799,8 +1831,7 @@ class SQPSolver:
                         # it: (locally) a stationary point of the violation.
                         status = "infeasible"
                     elif recoveries == MAX_RECOVERY:
-                        infeasible = (stage == _HOLD and
-                                      self._feasibility(c) > self.tol_feas)
+                        infeasible = stage == _HOLD and feas > self.tol_feas
                         status = ("infeasible" if infeasible
                                   else "line_search_failed")
                     else:
@@ -1830,17 +1861,21 @@ class SQPSolver:
             # start).
             if qp_solved:
                 y = yq
-            jty_new, stat = self._lagrangian(jd_new, g_new, y)
+            # the new point's measures, and the part of p that the linear
+            # model says remains (the next QP's warm start)
+            jty_new, p_ws = np.empty(n), np.empty(n)
+            stat, feas_new, dx_max = _accepted_measures(
+                jd_new, self._jac_rows, self._jac_cols, g_new, y, c_new, x_new, x, p, alpha,
+                self._cl, self._cu, self._cl_iscale, self._cu_iscale, jty_new,
+                self._grad_work, p_ws)
             if self.hessian_mode == "bfgs":
                 # both gradients of the Lagrangian with the same multipliers
                 jty_old = jty if qp_solved else self._jt(jd, y[:m])
                 self._bfgs_update(x_new - x, (g_new + jty_new) - (g + jty_old))
             keep_newton_hessian = (not restoring and alpha == 1.0 and recoveries == 0
-                                   and _abs_max(x_new - x) <= HESSIAN_REUSE_STEP)
-            x, f, g, c, jd = x_new, f_new, g_new, c_new, jd_new
-            # The linear model says (1 - alpha) p of this step remains.
-            p_ws = (1.0 - alpha) * p
-            if self._kkt_test(x, c, stat, y):
+                                   and dx_max <= HESSIAN_REUSE_STEP)
+            x, f, g, c, jd, feas = x_new, f_new, g_new, c_new, jd_new, feas_new
+            if self._kkt_test(x, c, stat, y, feas):
                 status = "converged"
             elif self.stall_iterations is not None and stalled >= self.stall_iterations:
                 status = "infeasible"

@@ -90,6 +90,31 @@ def _normal(J, i, sign, out):
 
 
 @njit(cache=True)
+def _nonzeros(normal, nonzero):
+    """The indices of ``normal``'s nonzero entries into ``nonzero``; their count."""
+    k = 0
+    for j in range(normal.size):
+        if normal[j] != 0.0:
+            nonzero[k] = j
+            k += 1
+    return k
+
+
+@njit(cache=True)
+def _times_normal(T, normal, nonzero, n_nonzero, d):
+    """``d = T normal`` (``H' n``) over the normal's nonzero entries; returns
+    ``|d|^2``."""
+    d_norm = 0.0
+    for j in range(T.shape[0]):
+        s = 0.0
+        for i in range(n_nonzero):
+            s += T[j, nonzero[i]] * normal[nonzero[i]]
+        d[j] = s
+        d_norm += s * s
+    return d_norm
+
+
+@njit(cache=True)
 def _rotate(T, j, k, c, s):
     """Columns ``j, k`` of ``H`` times the rotation ``[[c, -s], [s, c]]``,
     on ``T = H'`` (rows ``j, k``, contiguous)."""
@@ -180,21 +205,10 @@ def _add_equalities(J, l, u, T, R, active, sign, state, implied, normal, nonzero
         if l[pick] != u[pick]:
             continue
         _normal(J, pick, 1.0, normal)
-        n_nonzero = 0
-        for c in range(n):
-            if normal[c] != 0.0:
-                nonzero[n_nonzero] = c
-                n_nonzero += 1
-        d_norm = 0.0
+        d_norm = _times_normal(T, normal, nonzero, _nonzeros(normal, nonzero), d)
         tail = 0.0
-        for j in range(n):
-            s = 0.0
-            for i in range(n_nonzero):
-                s += T[j, nonzero[i]] * normal[nonzero[i]]
-            d[j] = s
-            d_norm += s * s
-            if j >= n_active:
-                tail += s * s
+        for j in range(n_active, n):
+            tail += d[j] * d[j]
         if tail <= DEPENDENT * d_norm:
             implied[n_implied] = pick
             n_implied += 1
@@ -371,24 +385,14 @@ def dual_active_set_solve(P, q, jd, jac_rows, jac_cols, l, u, tol, max_changes,
         if pick < 0:
             break
         _normal(J, pick, pick_sign, normal)
-        n_nonzero = 0
-        for j in range(n):
-            if normal[j] != 0.0:
-                nonzero[n_nonzero] = j
-                n_nonzero += 1
+        n_nonzero = _nonzeros(normal, nonzero)
         bound = l[pick] if pick_sign > 0.0 else -u[pick]
         new_mult = 0.0
         while True:            # steps towards adding row ``pick``
             changes += 1
             if changes > max_changes:
                 return FAILED
-            d_norm = 0.0
-            for j in range(n):
-                s = 0.0
-                for i in range(n_nonzero):
-                    s += T[j, nonzero[i]] * normal[nonzero[i]]
-                d[j] = s
-                d_norm += s * s
+            d_norm = _times_normal(T, normal, nonzero, n_nonzero, d)
             z_norm = 0.0
             for i in range(n):
                 z[i] = 0.0

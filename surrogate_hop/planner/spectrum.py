@@ -277,24 +277,26 @@ def _residual(d, e, y, rq):
 
 
 @njit(cache=True)
+def _symmetric_from_upper(src, dst):
+    """``dst`` symmetric with ``src``'s upper triangle."""
+    n = src.shape[0]
+    for i in range(n):
+        for j in range(i, n):
+            dst[i, j] = dst[j, i] = src[i, j]
+
+
+@njit(cache=True)
 def _floor_full(A, floor_rel, floor_abs, B):
     """``floor_spectrum`` by the whole eigendecomposition (upper triangle of A)."""
     n = A.shape[0]
     S = np.empty((n, n))
-    for i in range(n):
-        for j in range(i, n):
-            S[i, j] = A[i, j]
-            S[j, i] = A[i, j]
+    _symmetric_from_upper(A, S)
     lam, V = np.linalg.eigh(S)
     floor = max(floor_rel * max(abs(lam[0]), abs(lam[n - 1])), floor_abs)
     lam_min = lam[0]
     for i in range(n):
         lam[i] = max(abs(lam[i]), floor)
-    Bf = (V * lam) @ V.T
-    for i in range(n):
-        for j in range(i, n):
-            B[i, j] = Bf[i, j]
-            B[j, i] = Bf[i, j]
+    _symmetric_from_upper((V * lam) @ V.T, B)
     return lam_min, floor
 
 

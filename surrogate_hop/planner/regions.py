@@ -103,7 +103,8 @@ def _sequences_kernel(safe, heights, z0, cos_th, sin_th, drop_min, drop_max, N, 
 
     Depth first, in the order of the interval indices, which never decrease
     along a sequence (two footholds may share an interval). The first
-    foothold's range is its interval cut to ``reach``; each next one's is
+    foothold's range is its interval cut to where it can land on that
+    interval's top (:func:`first_foothold_range`); each next one's is
     its interval cut to the last range shifted by the spacing limits, and
     the search along a sequence stops at the first interval beyond that
     shift. A complete sequence must reach ``x_last``; then a backward pass
@@ -198,8 +199,9 @@ class Regions:
     boxes, clearances and cold start of every sequence; this holds what
     they share (the safe intervals, the block top under each, the blocks'
     right ends) as Python floats, the form that is cheapest for the
-    handful of intervals in a preview. The module's functions of the same
-    names build one for a single call.
+    handful of intervals in a preview, and as arrays for the sequence
+    search's kernel. The module's functions of the same names build one
+    for a single call.
     """
 
     def __init__(self, view):

@@ -542,8 +542,8 @@ def _convexify(H, jd, jac_rows, jac_cols, eq_mask, rho, curvature_floor, B):
     reaches the floor, up to AUGMENT_RHO_MAX), then every eigenvalue's
     magnitude floored at ``max(EIG_FLOOR max|lambda|, curvature_floor)``
     (:func:`.spectrum.floor_spectrum`, which finds only the eigenvectors
-    that change). Returns the rho used. (EIG_FLOOR and AUGMENT_RHO_MAX are read when numba
-    compiles the kernel.)
+    that change). Returns the rho used. (EIG_FLOOR and AUGMENT_RHO_MAX are
+    read when numba compiles the kernel.)
     """
     n = H.shape[0]
     m = eq_mask.size

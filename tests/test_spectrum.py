@@ -117,3 +117,36 @@ def test_a_failed_reduction_falls_back_to_the_whole_eigendecomposition():
     assert path == FULL
     np.testing.assert_allclose(B, want, atol=1e-12 * 30)
     assert np.array_equal(B, B.T) and got_min == pytest.approx(lam_min, abs=1e-12)
+
+
+def test_the_sqp_convexification_of_a_planner_hessian_matches_eigh():
+    """On the Lagrangian Hessian of a planner NLP (surrogate model, stairs,
+    a cold start), the SQP's ``_convexify`` (the floored spectrum of
+    (H + H')/2 + rho J_E'J_E) gives numpy's B, with eigenvalues to flip."""
+    from surrogate_hop.planner import make_model, regions, sqp
+    from surrogate_hop.planner.nlp import RECEDING, HorizonNLP, Limits
+    from surrogate_hop.terrain import Terrain
+    model, limits = make_model("surrogate"), Limits()
+    z0, view = np.array([0.0, 1.1, 1.2]), Terrain.stairs(0).crop(0.0, 4.0)
+    v_range = (model.domain_low[1], model.domain_high[1])
+    seq, ranges = regions.sequences(z0, view, 3, 4.0, limits, v_range)[0]
+    nlp = HorizonNLP(3, model, limits, terminal=RECEDING)
+    nlp.set_problem(z0, view, {"x": 4.0, "xd_band": (0.8, 1.4), "y_rel_min": 1.0},
+                    regions.foothold_boxes(view, seq), regions.clearances(view, seq, z0[0]))
+    w = regions.cold_start(z0, view, 3, 4.0, ranges, v_range)
+    _, _, _, jd = nlp.evaluate(w)
+    jd = jd.copy()
+    y = np.random.default_rng(5).normal(size=nlp.m)
+    H = nlp.hessian(w, y).copy()
+    eq = nlp.cl == nlp.cu
+    J = np.zeros((nlp.m, nlp.n))
+    J[nlp.jac_rows, nlp.jac_cols] = jd
+    J[~eq] = 0.0
+    rho = sqp.AUGMENT_RHO_MAX
+    A = 0.5 * (H + H.T) + rho * J.T @ J
+    want, lam_min, floor = _reference(A, sqp.EIG_FLOOR, sqp.CURVATURE_FLOOR)
+    assert lam_min < floor                 # the flip is exercised
+    B = np.empty_like(A)
+    assert sqp._convexify(H, jd, nlp.jac_rows, nlp.jac_cols, eq, rho,
+                          sqp.CURVATURE_FLOOR, B) == rho
+    np.testing.assert_allclose(B, want, rtol=0, atol=1e-12 * np.abs(want).max())

@@ -28,14 +28,14 @@ step direction is ``H_2 H_2' n`` (the columns of ``H`` beyond the active
 count), the change of the active multipliers ``R^{-1} H_1' n``.
 
 Equality rows are never dropped, and they are added first, all at once
-(Goldfarb and Idnani's method begins from the minimum on them, sec. 4):
-each takes one Householder reflection of ``H``'s trailing columns instead
-of a sequence of rotations, and no primal step; the point and multipliers
-on them follow from two triangular solves with ``R``. On the SQP's QPs (15
+(the method may as well begin from the minimum on them): each takes one
+Householder reflection of ``H``'s trailing columns instead of a sequence
+of rotations, and no primal step; the point and multipliers on them
+follow from two triangular solves with ``R``. On the SQP's QPs (15
 equality rows of 24 variables at N = 3) this phase took 14 of an ordinary
 QP's 35 us one row at a time; the QPs took 22 % less, with the same
-verdicts on 1,915 QPs of six benchmark runs and solutions within 2.3e-9
-(``bench/``-style replays: the primal point of the worst conditioned one).
+verdicts on 1,915 QPs captured from six benchmark runs, and solutions
+within 2.3e-9 relative (on the worst-conditioned QP).
 
 The result is returned only if it passes the optimality test of
 :func:`.qpcheck.active_set_solve` (:func:`.qpcheck._kkt_holds`), so rounding

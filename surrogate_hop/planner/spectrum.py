@@ -360,9 +360,7 @@ def floor_spectrum_with(A, floor_rel, floor_abs, B, max_sweeps):
             for j in range(i, n):
                 B[i, j] += ci * v[j]
         k += 1
-    for i in range(n):
-        for j in range(i + 1, n):
-            B[j, i] = B[i, j]
+    _symmetric_from_upper(B, B)
     return lam[0], floor, TRIDIAGONAL
 
 

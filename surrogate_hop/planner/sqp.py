@@ -692,13 +692,7 @@ def _accepted_measures(jd, jac_rows, jac_cols, g, y, c, x_new, x, p, alpha, cl, 
     remains (each as numpy rounds it)."""
     stat = _lagrangian_gradient(jd, jac_rows, jac_cols, g, y, jty, grad)
     feas = _feasibility_kernel(cl, cu, cl_iscale, cu_iscale, c)
-    dx = 0.0
-    for i in range(x.size):
-        v = abs(x_new[i] - x[i])
-        if v > dx or v != v:
-            dx = v
-            if v != v:
-                break
+    dx = _abs_max(x_new - x)
     for i in range(p.size):
         p_ws[i] = (1.0 - alpha) * p[i]
     return stat, feas, dx

@@ -597,9 +597,12 @@ def test_loop_kernels_give_numpys_bits():
             np.maximum(np.maximum(cl - (c + jp), (c + jp) - cu), 0.0))
         # the loop's two fused calls: the same numbers as the parts, and numpy's
         jty2, grad2 = np.empty(n), np.empty(n)
-        measures = sqp._qp_measures(jd, rows, cols, g, c, p, y, cl, cu, jty2, grad2, work)
+        Bq = rng.normal(size=(n, n))
+        Bq = Bq @ Bq.T
+        measures = sqp._qp_measures(jd, rows, cols, g, c, p, y, Bq, cl, cu, jty2, grad2,
+                                    work)
         assert measures == (stat, sqp._model_violation(jd, rows, cols, c, p, cl, cu, work),
-                            abs(p).max(), abs(y[:m]).max())
+                            abs(p).max(), abs(y[:m]).max(), g.dot(p), p.dot(Bq.dot(p)))
         assert np.array_equal(jty2, jty) and np.array_equal(grad2, grad)
         step, p_ws = rng.normal(size=n), np.empty(n)
         x_new = p + 1e-3 * step

@@ -671,15 +671,17 @@ def _model_violation(jd, jac_rows, jac_cols, c, p, cl, cu, work):
 
 
 @njit(cache=True)
-def _qp_measures(jd, jac_rows, jac_cols, g, c, p, y, cl, cu, jty, grad, work):
+def _qp_measures(jd, jac_rows, jac_cols, g, c, p, y, B, cl, cu, jty, grad, work):
     """What the SQP loop reads off a QP's step ``p`` and multipliers ``y``
-    at its point (one call for four kernels' results, each with their bits):
+    at its point (one call for six kernels' results, each with their bits):
     ``max |grad L|`` (``jty`` and ``grad`` filled as by
     :func:`_lagrangian_gradient`), the l1 violation of the linearised rows
-    (:func:`_model_violation`), ``max |p|`` and ``max |y_c|``."""
+    (:func:`_model_violation`), ``max |p|``, ``max |y_c|``, ``g' p`` and the
+    model's curvature ``p' B p`` along the step."""
     stat = _lagrangian_gradient(jd, jac_rows, jac_cols, g, y, jty, grad)
     viol_model = _model_violation(jd, jac_rows, jac_cols, c, p, cl, cu, work)
-    return stat, viol_model, _abs_max(p), _abs_max(y[:c.size])
+    return (stat, viol_model, _abs_max(p), _abs_max(y[:c.size]), np.dot(g, p),
+            np.dot(p, np.dot(B, p)))
 
 
 @njit(cache=True)
@@ -1767,9 +1769,9 @@ class SQPSolver:
                     self._y_last = y_ws = yq
                 qp_solved = self._qp_solved   # (a second-order correction's QP resets it)
                 jty = np.empty(n)
-                stat, viol_model, p_max, y_max = _qp_measures(
-                    jd, self._jac_rows, self._jac_cols, g, c, p, yq, self._cl, self._cu,
-                    jty, self._grad_work, self._row_work)
+                stat, viol_model, p_max, y_max, gp, curv_p = _qp_measures(
+                    jd, self._jac_rows, self._jac_cols, g, c, p, yq, self._B, self._cl,
+                    self._cu, jty, self._grad_work, self._row_work)
                 # KKT test at the current point with the new multipliers (a
                 # restoration step is taken only at an infeasible point).
                 if not restoring and self._kkt_test(x, c, stat, yq, feas):
@@ -1793,11 +1795,10 @@ class SQPSolver:
                     self._passed = None    # measures not computed: see below
                     status = "converged" if feas <= self.tol_feas else "infeasible"
                     break
-                gp = float(g.dot(p))
                 dominance_test = (self.cost_bound is not None and qp_solved and not restoring
                                   and feas <= DOMINATED_FEAS)
-                curv = (float(p.dot(self._B.dot(p))) if viol > 0.0 or dominance_test
-                        else 0.0)   # the model's curvature along p, where it is needed
+                # the model's curvature along p, where it is needed
+                curv = curv_p if viol > 0.0 or dominance_test else 0.0
                 if dominance_test and f + min(gp + 0.5 * curv, 0.0) > self.cost_bound:
                     status = "dominated"
                     break

@@ -18,12 +18,13 @@ from test_qpcheck import qp_with_known_solution
 TOL = 1e-7
 
 
-def call(qp, P=None, max_changes=200):
+def call(qp, P=None, max_changes=200, y_warm=None):
     n = qp["q"].size
     x_out, y_out = np.empty(n), np.empty(qp["l"].size)
+    warm = np.zeros(qp["l"].size) if y_warm is None else y_warm
     verdict = dual_active_set_solve(qp["P"] if P is None else P, qp["q"], qp["jd"],
                                     qp["rows"], qp["cols"], qp["l"], qp["u"], TOL,
-                                    max_changes, x_out, y_out)
+                                    max_changes, x_out, y_out, warm)
     return verdict, x_out, y_out
 
 
@@ -178,3 +179,36 @@ def test_the_change_limit_fails_rather_than_returns_a_wrong_point():
     qp = qp_with_known_solution(3)
     assert call(qp, max_changes=1)[0] == FAILED
     assert call(qp)[0] == SOLVED
+
+
+def test_a_warm_start_from_the_solution_needs_no_further_change():
+    """From the solution's own multipliers the method adds its active rows
+    and stops: as many changes as active rows, where the cold start needs
+    more; the same point."""
+    fewer = 0
+    for seed in range(120):
+        qp = random_qp(seed)
+        verdict, x, y = call(qp)
+        if verdict != SOLVED:
+            continue
+        n_active = int(np.count_nonzero(y))
+        warm = call(qp, max_changes=n_active, y_warm=y)
+        assert warm[0] == SOLVED, seed
+        np.testing.assert_allclose(warm[1], x, atol=1e-9 * (1 + np.abs(x).max()))
+        fewer += call(qp, max_changes=n_active)[0] == FAILED
+    assert fewer > 20
+
+
+def test_any_warm_start_gives_the_cold_start_verdict_and_point():
+    """Warm multipliers on arbitrary rows, with either sign (so some point
+    at infinite bounds, some rows are not active at the solution and some
+    normals depend on others): only the work changes."""
+    for seed in range(120):
+        qp = random_qp(seed)
+        rng = np.random.default_rng(500 + seed)
+        verdict, x, _ = call(qp)
+        y_warm = np.where(rng.random(qp["l"].size) < 0.4, rng.normal(size=qp["l"].size), 0.0)
+        warm = call(qp, y_warm=y_warm)
+        assert warm[0] == verdict, seed
+        if verdict == SOLVED:
+            np.testing.assert_allclose(warm[1], x, atol=1e-7 * (1 + np.abs(x).max()))

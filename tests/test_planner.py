@@ -18,8 +18,8 @@ from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
                                            TERMINAL_REACH, TERMINAL_SPEED_BAND,
                                            UNPROMISING_MARGIN, HorizonPlanner)
 from surrogate_hop.planner.model import ExactModel
-from surrogate_hop.planner.nlp import (FINAL, NR, R_CLR, RECEDING, THETA, X, XC, HorizonNLP,
-                                        Limits)
+from surrogate_hop.planner.nlp import (FINAL, FINAL_APEX_GAP, NR, NV, R_APEX, R_CLR, RECEDING,
+                                        THETA, X, XC, XD, HorizonNLP, Limits)
 from surrogate_hop.planner.receding import make_model, run, warm_up
 from surrogate_hop.planner.sqp import SQPSolver
 from surrogate_hop.terrain import EDGE_MARGIN, Terrain
@@ -271,6 +271,121 @@ def test_the_sequence_search_finds_what_plain_recursion_finds():
     assert overflowed > 10 and unreachable > 10
 
 
+def test_a_views_regions_answer_as_plain_python_does():
+    """Each start's boxes and clearances, and the sequence of a shifted
+    plan's footholds, come from kernels: on random views of every kind,
+    the same numbers as the definitions written plainly."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for kind in ("stones", "stairs", "mixed"):
+        terr = Terrain.generate(kind, seed=int(rng.integers(100)))
+        for _ in range(20):
+            x0 = float(rng.uniform(0.0, terr.length - 5.0))
+            view = terr.crop(x0, x0 + 4.0)
+            regs = regions.Regions(view)
+            safe, blocks = view.safe_intervals().tolist(), view.blocks.tolist()
+            if not safe:
+                continue
+            mids = [0.5 * (a + b) for a, b in safe]
+            tops = [max((blk for blk in blocks if blk[0] <= m), key=lambda blk: blk[0])
+                    for m in mids]
+            seq = tuple(sorted(rng.integers(0, len(safe), int(rng.integers(1, 5))).tolist()))
+            want = []
+            for i, k in enumerate(seq):
+                xl, h = tops[k][0], tops[k][2]
+                start = max(xl - regions.CLEARANCE_REACH, x0 if i == 0 else safe[seq[i - 1]][0])
+                H = max((hb for _, xb, hb in blocks if start < xb <= xl + 1e-12),
+                        default=-np.inf)
+                want.append(safe[k] + [xl, H if H > h else -np.inf])
+            assert regs.start_bounds(seq, x0).tolist() == want
+            assert regs.foothold_boxes(seq).tolist() == [w[:2] for w in want]
+            assert regs.clearances(seq, x0).tolist() == [w[2:] for w in want]
+            feet = [rng.uniform(safe[k][0], safe[k][1]) for k in seq]
+            assert regs.sequence_of(np.array(feet)) == seq
+            off = feet[-1] + rng.choice([-1.0, 1.0]) * 2e-6
+            gaps = [max(a - off, off - b) for a, b in safe]
+            near = regs.sequence_of(np.array(feet[:-1] + [off]))
+            assert near == (None if min(gaps) > 1e-6 else seq[:-1] + (int(np.argmin(gaps)),))
+            checked += 1
+    assert checked > 40
+
+
+def test_set_target_and_set_start_write_the_bounds_of_their_definitions():
+    """The NLP's bounds after set_problem, written by two kernels, against
+    the definitions of MODEL.md written plainly, for receding and final
+    targets with and without their bands."""
+    rng = np.random.default_rng(8)
+    model = ExactModel()
+    view = Terrain.stairs(0).crop(0.0, 4.0)
+    for terminal in (RECEDING, FINAL):
+        for N in (1, 2, 4):
+            nlp = HorizonNLP(N, model, LIM, terminal)
+            xl0, xu0 = nlp.xl.copy(), nlp.xu.copy()
+            for trial in range(6):
+                target = {"x": float(rng.uniform(3, 5))}
+                if terminal == FINAL:
+                    target.update(xd=float(rng.uniform(0.8, 1.4)), y=float(rng.uniform(1, 1.3)))
+                if trial % 2:
+                    target.update(xd_band=(0.9, 1.3), y_rel_min=float(rng.uniform(0.9, 1.1)),
+                                  xd_last_band=(0.95, 1.25), y_rel_last_min=1.05)
+                boxes = np.sort(rng.uniform(0, 4, (N, 2)), axis=1)
+                clear = np.column_stack([rng.uniform(0, 4, N),
+                                         np.where(rng.random(N) < 0.5, 0.3, -np.inf)])
+                nlp.set_problem(np.array([0.0, 1.1, 1.2]), view, target, boxes, clear)
+                xl, xu = xl0.copy(), xu0.copy()
+                cl, cu = nlp.cl.copy(), nlp.cu.copy()
+                for i in range(N):
+                    xl[NV * i + XC], xu[NV * i + XC] = boxes[i]
+                    apex = i == N - 1
+                    if not (apex and terminal == FINAL):
+                        lo, hi = target.get("xd_band", (-np.inf, np.inf))
+                        if apex and terminal == RECEDING:
+                            lo = max(lo, target.get("xd_last_band", (-np.inf,))[0])
+                            hi = min(hi, target.get("xd_last_band", (0, np.inf))[1])
+                        xl[NV * i + XD] = max(xl0[NV * i + XD], lo)
+                        xu[NV * i + XD] = min(xu0[NV * i + XD], hi)
+                    if terminal == FINAL and not apex:
+                        xu[NV * i + X] = target["x"] - FINAL_APEX_GAP
+                    y_min = target.get("y_rel_min", -np.inf)
+                    if apex and terminal == RECEDING:
+                        y_min = max(y_min, target.get("y_rel_last_min", -np.inf))
+                    assert cl[NR * i + R_APEX] == y_min and cu[NR * i + R_APEX] == np.inf
+                    assert cl[NR * i + R_CLR] == (0.0 if np.isfinite(clear[i, 1]) else -np.inf)
+                t = NR * N
+                assert cl[t] == target["x"] and cu[t] == np.inf
+                if terminal == FINAL:
+                    assert cl[t + 1] == cu[t + 1] == target["xd"]
+                    assert cl[t + 2] == cu[t + 2] == target["y"]
+                assert np.array_equal(nlp.xl, xl) and np.array_equal(nlp.xu, xu)
+                assert np.array_equal(nlp.clear_x, clear[:, 0])
+                assert np.array_equal(nlp.clear_h, clear[:, 1])
+
+
+def test_the_shifted_plan_drops_the_executed_step_and_adds_one_like_the_last():
+    """The warm start of the next replan: the last plan without its first
+    step; for as many steps as before, one more step as long as the last
+    (its apex and foothold moved on by it); the last apex on the target."""
+    rng = np.random.default_rng(2)
+    hp = HorizonPlanner(ExactModel(), LIM, 4.0)
+    assert hp._shifted(3, RECEDING, {"x": 5.0}) is None
+    W = rng.normal(size=(3, NV))
+    W[:, X] = [1.0, 2.2, 3.5]
+    hp.previous = horizon.Candidate(3, RECEDING, (0, 1, 2), W.reshape(-1), 1.0, "converged",
+                                    4, 0.0, True)
+    fewer = hp._shifted(2, RECEDING, {"x": 5.0}).reshape(2, NV)
+    assert np.array_equal(fewer[0], W[1]) and fewer[1, X] == 5.0
+    assert np.array_equal(np.delete(fewer[1], X), np.delete(W[2], X))
+    same = hp._shifted(3, FINAL, {"x": 4.0, "xd": 0.9, "y": 1.1}).reshape(3, NV)
+    assert np.array_equal(same[:2], W[1:])
+    step = W[2, X] - W[1, X]
+    assert same[2, XC] == W[2, XC] + step and same[2, X] == max(W[2, X] + step, 4.0)
+    assert (same[2, XD], same[2, 7]) == (0.9, 1.1)
+    assert hp._shifted(1, RECEDING, {"x": 5.0}) is None      # two steps fewer
+    assert hp._shifted(4, RECEDING, {"x": 5.0}) is None      # one more than that
+    hp.previous = horizon.Candidate(1, RECEDING, (0,), W[0], 1.0, "converged", 4, 0.0, True)
+    assert hp._shifted(1, RECEDING, {"x": 5.0}) is None      # nothing left to shift
+
+
 def test_a_capped_multi_start_keeps_the_sequences_nearest_an_even_gait(monkeypatch):
     """Where more than MAX_SEQUENCES sequences are feasible (stones every
     0.7 m, five footholds over 8 m: 206), the ones kept lie nearest an
@@ -399,7 +514,8 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
             " sqp._complementarity_kernel, sqp._squares_finite, sqp._max_violation_kernel,"
             " sqp._lagrangian_gradient, sqp._qp_measures,"
             " sqp._accepted_measures,"
-            " dualqp.dual_active_set_solve, nlp._same_point)\n"
+            " dualqp.dual_active_set_solve, nlp._same_point, nlp._start_kernel,"
+            " regions._start_bounds_kernel, regions._sequence_of_kernel, regions._tops_kernel, nlp._target_kernel)\n"
             "model = make_model('surrogate')\n"
             "warm_up(model)\n"
             "print(*[len(k.signatures) for k in kernels])\n"
@@ -413,7 +529,7 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
                          check=True)
     # loaded by the warm-up, with the signatures that a run's restoration
     # QPs and exact steps then use (no new compilation in them)
-    assert out.stdout.split() == ["1"] * 39
+    assert out.stdout.split() == ["1"] * 49
 
 
 def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):

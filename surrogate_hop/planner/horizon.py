@@ -342,20 +342,17 @@ class HorizonPlanner:
     def _shifted(self, N, terminal, target):
         """The previous plan moved on by one step, as a start for N steps."""
         prev = self.previous
-        if prev is None:
+        if prev is None or prev.N - 1 not in (N - 1, N) or prev.N == 1:
             return None
-        W = prev.w.reshape(prev.N, NV)[1:]
-        if W.shape[0] == 0:
-            return None
-        if W.shape[0] == N - 1:
-            last = W[-1].copy()
-            step = W[-1, X] - (W[-2, X] if W.shape[0] > 1 else W[-1, X] - 1.3)
-            last[X] += step
-            last[XC] += step
-            W = np.vstack([W, last])
-        if W.shape[0] != N:
-            return None
-        W = W.copy()
+        Wp = prev.w.reshape(prev.N, NV)
+        W = np.empty((N, NV))
+        W[:prev.N - 1] = Wp[1:]
+        if prev.N == N:
+            # one step more, as long as the last one
+            step = Wp[-1, X] - (Wp[-2, X] if prev.N > 2 else Wp[-1, X] - 1.3)
+            W[-1] = Wp[-1]
+            W[-1, X] += step
+            W[-1, XC] += step
         if terminal == RECEDING:
             W[-1, X] = target["x"]
         else:
@@ -425,16 +422,19 @@ class HorizonPlanner:
         # its N: all arrive, SQP iterations per replan -6.5 %, 7 runs' MCOT
         # moved by more than 0.1 % (on stones: mean +0.07 %).
         starts.sort(key=lambda s: (-s[0], not s[3]))
+        targeted = set()   # the NLPs whose apex, view and target are set
+        best = min((c.f for c in plan.candidates), default=None)   # the cheapest so far
         for N, seq, w_start, warm in starts:
             nlp, solver = self.solver(N, terminal)
-            nlp.set_problem(z0, view, target, regs.foothold_boxes(seq),
-                            regs.clearances(seq, z0[0]))
+            if N not in targeted:
+                nlp.set_target(z0, view, target)
+                targeted.add(N)
+            nlp.set_start(regs.start_bounds(seq, z0[0]))
             w_start = np.minimum(np.maximum(w_start, nlp.xl), nlp.xu)   # (np.clip is slower)
             if not warm:
                 solver.reset_hessian()
             solver.max_iter, solver.abandon, solver.stall_iterations = (
                 BUDGET_WITH_PLAN if plan.candidates else BUDGET_FIRST)
-            best = min((c.f for c in plan.candidates), default=None)
             solver.cost_bound = None if best is None else best + DOMINANCE_MARGIN * abs(best)
             solver.cost_ceiling = (None if best is None else
                                    best + UNPROMISING_MARGIN * abs(best))
@@ -443,11 +443,12 @@ class HorizonPlanner:
             plan.iterations += res.iterations
             plan.qp_iterations += res.qp_iterations
             plan.osqp_solves += res.osqp_solves
-            cand = Candidate(N, terminal, seq, res.x.copy(), float(res.f), res.status,
+            cand = Candidate(N, terminal, seq, res.x, float(res.f), res.status,
                              res.iterations, float(res.max_violation), warm)
             plan.tried.append(cand)
             if cand.usable:
                 plan.candidates.append(cand)
+                best = cand.f if best is None else min(best, cand.f)
 
     def unpack(self, cand, z0):
         """Controls (N,3), footholds (N,), apexes (N+1,3) of a candidate."""

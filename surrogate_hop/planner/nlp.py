@@ -311,6 +311,58 @@ class Limits:
         return list(range(max(lo, 1), hi + 1))
 
 
+_FREE = (-np.inf, np.inf)   # a band the target does not give
+
+
+@njit(cache=True)
+def _target_kernel(xl, xu, cl, cu, xd_domain, final, t, x, xd, y, band_lo, band_hi,
+                   last_lo, last_hi, y_min, y_last_min):
+    """:meth:`HorizonNLP.set_target`'s writes: the terminal rows (from row
+    ``t``: x_N >= x, and in a final plan xd_N = xd, y_N = y); every apex
+    speed in its domain and the band, the last one's (receding) also in its
+    own band; in a final plan the apexes before the last FINAL_APEX_GAP
+    before x; every apex height row above ``y_min``, the last one's
+    (receding) above ``y_last_min`` too. (A band or floor the target does
+    not give is infinite here.)"""
+    N = xd_domain.shape[0]
+    cl[t], cu[t] = x, np.inf
+    if final:
+        cl[t + 1] = cu[t + 1] = xd
+        cl[t + 2] = cu[t + 2] = y
+    last = N - 1 if final else N
+    for i in range(last):
+        b = NV * i + XD
+        xl[b] = max(xd_domain[i, 0], band_lo)
+        xu[b] = min(xd_domain[i, 1], band_hi)
+    if not final:
+        b = NV * (N - 1) + XD
+        xl[b], xu[b] = max(xl[b], last_lo), min(xu[b], last_hi)
+    else:
+        for i in range(N - 1):
+            xu[NV * i + X] = x - FINAL_APEX_GAP
+    for i in range(N):
+        cl[NR * i + R_APEX] = y_min
+        cu[NR * i + R_APEX] = np.inf
+    if not final:
+        r = NR * (N - 1) + R_APEX
+        cl[r] = max(cl[r], y_last_min)
+
+
+@njit(cache=True)
+def _start_kernel(bounds, xl, xu, cl, cu, xc_lo, xc_hi, clear_x, clear_h):
+    """:meth:`HorizonNLP.set_start`'s writes: the foothold boxes into the
+    variable bounds (and contiguous copies ``xc_lo``, ``xc_hi`` for the
+    Hessian's kernel), the clearances, and each clearance row bound
+    (``c >= 0``) where its top is finite, else free."""
+    for i in range(bounds.shape[0]):
+        xl[NV * i + XC], xu[NV * i + XC] = bounds[i, 0], bounds[i, 1]
+        xc_lo[i], xc_hi[i] = bounds[i, 0], bounds[i, 1]
+        clear_x[i], clear_h[i] = bounds[i, 2], bounds[i, 3]
+        r = NR * i + R_CLR
+        cl[r] = 0.0 if math.isfinite(bounds[i, 3]) else -np.inf
+        cu[r] = np.inf
+
+
 class HorizonNLP:
     """The NLP for N steps, with a fixed Jacobian pattern, in SQPProblem form.
 
@@ -340,8 +392,6 @@ class HorizonNLP:
         self.cl = np.zeros(self.m)
         self.cu = np.zeros(self.m)
         self._static_bounds()
-        self._clr_rows = slice(R_CLR, NR * N, NR)     # rows set per solve
-        self._apex_rows = slice(R_APEX, NR * N, NR)
         # work arrays for the hot loop
         self.S = np.empty((N, 5))
         self.Ym = np.empty((N, 4))
@@ -354,6 +404,8 @@ class HorizonNLP:
         self.grad = np.empty(self.n)
         self.H = np.zeros((self.n, self.n))
         self.z0 = np.zeros(3)
+        self._xc_lo = np.full(N, -np.inf)  # the foothold boxes, contiguous
+        self._xc_hi = np.full(N, np.inf)
         self.clear_x = np.zeros(N)       # left end of each foothold's block
         self.clear_h = np.full(N, -np.inf)  # top to clear before it (-inf: none)
         self.evaluations = 0
@@ -382,7 +434,7 @@ class HorizonNLP:
 
     def _static_bounds(self):
         lim, lo, hi = self.limits, self.model.domain_low, self.model.domain_high
-        self._xd_domain = []
+        self._xd_domain = np.empty((self.N, 2))   # each apex speed's domain
         for i in range(self.N):
             b = NV * i
             self.xl[b + THETA], self.xu[b + THETA] = max(lim.theta[0], lo[2]), min(lim.theta[1], hi[2])
@@ -393,7 +445,7 @@ class HorizonNLP:
                 self.xl[b + XD], self.xu[b + XD] = lo[0], hi[0]
             else:
                 self.xl[b + XD] = 0.0
-            self._xd_domain.append((float(self.xl[b + XD]), float(self.xu[b + XD])))
+            self._xd_domain[i] = self.xl[b + XD], self.xu[b + XD]
             r = NR * i
             self.cl[r + R_LEN], self.cu[r + R_LEN] = lim.step_length
             self.cl[r + R_G0:r + R_G0 + N_MARGINS] = 0.0
@@ -402,7 +454,8 @@ class HorizonNLP:
 
     # -- per-solve data ---------------------------------------------------------
     def set_problem(self, z0, view, target, foothold_bounds=None, clearance=None):
-        """Measured apex, terrain view, terminal target, foothold boxes.
+        """Measured apex, terrain view, terminal target, foothold boxes:
+        :meth:`set_target` then :meth:`set_start`.
 
         Parameters
         ----------
@@ -421,56 +474,38 @@ class HorizonNLP:
             a row binds wherever H is finite. Which tops a step's fall can
             pass over is the caller's to decide (``regions.clearances``).
         """
+        self.set_target(z0, view, target)
+        n = self.N
+        boxes = (np.tile([-np.inf, np.inf], (n, 1)) if foothold_bounds is None
+                 else np.asarray(foothold_bounds, dtype=float).reshape(n, 2))
+        clear = (np.tile([0.0, -np.inf], (n, 1)) if clearance is None
+                 else np.asarray(clearance, dtype=float).reshape(n, 2))
+        self.set_start(np.hstack((boxes, clear)))
+
+    def set_target(self, z0, view, target):
+        """The part of :meth:`set_problem` that the starts of one replan
+        share: the apex, the view and the target's rows and bounds."""
         self.z0[:] = z0
         hb, hcoef = view.smooth_height_pp
         cb, ccoef = view.cost_pp
         self._pp = (hb, hcoef, cb, ccoef)
         self._w_evaluated = None
-        t = self.m_steps
-        if self.terminal == RECEDING:
-            self.cl[t], self.cu[t] = target["x"], np.inf
-        else:
-            self.cl[t], self.cu[t] = target["x"], np.inf
-            self.cl[t + 1] = self.cu[t + 1] = target["xd"]
-            self.cl[t + 2] = self.cu[t + 2] = target["y"]
-        if foothold_bounds is None:
-            self.xl[XC::NV], self.xu[XC::NV] = -np.inf, np.inf
-        else:
-            boxes = np.asarray(foothold_bounds, dtype=float)
-            self.xl[XC::NV], self.xu[XC::NV] = boxes[:, 0], boxes[:, 1]
-        # the foothold boxes as the Hessian's kernel takes them (contiguous)
-        self._xc_lo = np.ascontiguousarray(self.xl[XC::NV])
-        self._xc_hi = np.ascontiguousarray(self.xu[XC::NV])
-        if clearance is None:
-            self.clear_x[:], self.clear_h[:] = 0.0, -np.inf
-        else:
-            self.clear_x[:], self.clear_h[:] = clearance[:, 0], clearance[:, 1]
-        for i, h in enumerate(self.clear_h.tolist()):   # (Python floats: cheaper here)
-            self.cl[NR * i + R_CLR] = 0.0 if math.isfinite(h) else -np.inf
-        self.cu[self._clr_rows] = np.inf
-        # every planned apex stays in the band around the goal speed and above
-        # the floor of apex heights (the final one is pinned in a final plan)
-        lo, hi = target.get("xd_band", (-np.inf, np.inf))
-        last = self.N - 1 if self.terminal == FINAL else self.N
-        for i in range(last):
-            b = NV * i + XD
-            self.xl[b] = max(self._xd_domain[i][0], lo)
-            self.xu[b] = min(self._xd_domain[i][1], hi)
-        if self.terminal == RECEDING and "xd_last_band" in target:
-            b = NV * (self.N - 1) + XD
-            lo, hi = target["xd_last_band"]
-            self.xl[b], self.xu[b] = max(self.xl[b], lo), min(self.xu[b], hi)
-        if self.terminal == FINAL:
-            # the apexes before the last stay far enough behind the end of the
-            # terrain that one more step still has a foothold on it
-            for i in range(self.N - 1):
-                self.xu[NV * i + X] = target["x"] - FINAL_APEX_GAP
-        rows = self._apex_rows
-        self.cl[rows] = target.get("y_rel_min", -np.inf)
-        self.cu[rows] = np.inf
-        if self.terminal == RECEDING and "y_rel_last_min" in target:
-            r = NR * (self.N - 1) + R_APEX
-            self.cl[r] = max(self.cl[r], target["y_rel_last_min"])
+        band = target.get("xd_band", _FREE)
+        last_band = target.get("xd_last_band", _FREE)
+        _target_kernel(self.xl, self.xu, self.cl, self.cu, self._xd_domain,
+                       self.terminal == FINAL, self.m_steps, target["x"],
+                       target.get("xd", np.nan), target.get("y", np.nan), band[0], band[1],
+                       last_band[0], last_band[1], target.get("y_rel_min", -np.inf),
+                       target.get("y_rel_last_min", -np.inf))
+
+    def set_start(self, bounds):
+        """The part of :meth:`set_problem` that is a start's own: ``bounds``
+        (N, 4) holds per foothold its box (columns 0-1) and its clearance
+        (x_L, H) (columns 2-3), as ``regions.Regions.start_bounds`` gives
+        them."""
+        self._w_evaluated = None
+        _start_kernel(bounds, self.xl, self.xu, self.cl, self.cu, self._xc_lo, self._xc_hi,
+                      self.clear_x, self.clear_h)
 
     # -- evaluation ----------------------------------------------------------------
     def evaluate(self, w):

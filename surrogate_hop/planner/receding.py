@@ -10,7 +10,7 @@ import numpy as np
 from .. import exact
 from ..errors import SurrogateHopError
 from . import check as chk
-from . import sqp
+from . import regions, sqp
 from .horizon import HorizonPlanner
 from .model import ExactModel, SurrogateModel
 from .nlp import Limits
@@ -137,6 +137,7 @@ def warm_up(model, limits=None):
         z = np.array([x, START["xd"], START["y"]])
         hp.plan(z, terr.crop(x, x + 4.0), terr.length, goal)
     sqp.load_kernels()   # the restoration QP's kernels, if these plans needed none
+    regions.load_kernels()   # and the shifted plan's (these plans have none to shift)
     exact.step(np.array([START["x"], START["xd"], START["y"]]),
                np.array([np.radians(15.0), 1.0, 1.0]), terr)
     gc.freeze()

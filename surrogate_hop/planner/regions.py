@@ -207,16 +207,15 @@ class Regions:
     def __init__(self, view):
         self.view = view
         self._safe = view.safe_intervals()
-        self.safe = self._safe.tolist()
-        self.tops = block_tops_of(view, self._safe).tolist() if self.safe else []
-        self.right_ends = view.blocks[:, 1:].tolist()   # (x_right, height) of each block
-        self._heights = np.array([top[2] for top in self.tops])
-        self._clearance = {}
+        self._blocks = view.blocks
+        K = self._safe.shape[0]
+        self._tops, self._heights = np.empty((K, 3)), np.empty(K)
+        _tops_kernel(self._blocks, self._safe, self._tops, self._heights)
         self._found = {}   # the search's output buffers, by N
 
     def sequences(self, z0, N, x_end, limits, v_range):
         """See :func:`sequences`."""
-        if not self.safe:
+        if not self._safe.shape[0]:
             return []
         cos_th, sin_th = _theta_grid(*limits.theta)
         x_last = x_end - LAST_FOOT_TO_APEX[1]   # the last apex reaches x_end
@@ -232,7 +231,7 @@ class Regions:
                 break
             self._found[N] = (np.empty((4 * seqs.shape[0], N), dtype=np.int64),
                               np.empty((4 * seqs.shape[0], N, 2)))
-        found = [(tuple(seqs[i].tolist()), ranges[i].copy()) for i in range(count)]
+        found = list(zip(map(tuple, seqs[:count].tolist()), ranges[:count].copy()))
         if count > MAX_SEQUENCES:
             # the ones nearest an even gait: footholds spread evenly over
             # the preview, where the cold start puts them
@@ -251,38 +250,90 @@ class Regions:
                            float(v_range[0]), float(v_range[1]), _COS_THETA0,
                            final_state is not None, float(xd_last), float(y_last))
 
+    def start_bounds(self, seq, x0):
+        """A start's foothold boxes and clearances, (N, 4): columns 0-1
+        :meth:`foothold_boxes`, 2-3 :meth:`clearances` (one kernel call)."""
+        out = np.empty((len(seq), 4))
+        _start_bounds_kernel(self._safe, self._tops, self._blocks,
+                             np.array(seq, dtype=np.int64), float(x0), out)
+        return out
+
     def clearances(self, seq, x0):
-        """See :func:`clearances`. (A replan's sequences share most of their
-        footholds and the intervals before them: each pair is read once.)"""
-        out = []
-        for i, k in enumerate(seq):
-            xl, _, h = self.tops[k]
-            start = max(xl - CLEARANCE_REACH, x0 if i == 0 else self.safe[seq[i - 1]][0])
-            row = self._clearance.get((k, start))
-            if row is None:
-                H = max((hb for xb, hb in self.right_ends if start < xb <= xl + 1e-12),
-                        default=-np.inf)
-                row = self._clearance[k, start] = (xl, H if H > h else -np.inf)
-            out.append(row)
-        return np.array(out, dtype=float).reshape(-1, 2)
+        """See :func:`clearances`."""
+        return self.start_bounds(seq, x0)[:, 2:].copy()
 
     def foothold_boxes(self, seq):
         """See :func:`foothold_boxes`."""
-        return np.array([self.safe[k] for k in seq], dtype=float).reshape(-1, 2)
+        return self._safe[list(seq)].reshape(-1, 2)
 
     def sequence_of(self, footholds, tol=1e-6):
         """See :func:`sequence_of`."""
-        if not self.safe:
+        if not self._safe.shape[0]:
             return None
-        out = []
-        for x in footholds:
-            x = float(x)
-            gap = [max(a - x, x - b) for a, b in self.safe]
-            k = min(range(len(gap)), key=gap.__getitem__)   # the first nearest, as argmin
-            if gap[k] > tol:
-                return None
-            out.append(k)
-        return tuple(out)
+        x = np.ascontiguousarray(footholds, dtype=float).reshape(-1)
+        out = np.empty(x.size, dtype=np.int64)
+        if not _sequence_of_kernel(self._safe, x, tol, out):
+            return None
+        return tuple(out.tolist())
+
+
+@njit(cache=True)
+def _tops_kernel(blocks, safe, tops, heights):
+    """:func:`block_tops_of` into ``tops``, and their heights: the block
+    whose left end is the last at or before each interval's middle."""
+    for k in range(safe.shape[0]):
+        mid = 0.5 * (safe[k, 0] + safe[k, 1])
+        j = np.searchsorted(blocks[:, 0], mid, side="right") - 1
+        if j < 0:
+            j += blocks.shape[0]    # (numpy's index -1)
+        tops[k, 0], tops[k, 1], tops[k, 2] = blocks[j, 0], blocks[j, 1], blocks[j, 2]
+        heights[k] = blocks[j, 2]
+
+
+@njit(cache=True)
+def _start_bounds_kernel(safe, tops, blocks, seq, x0, out):
+    """:meth:`Regions.start_bounds`: per foothold i on interval k = seq[i],
+    the interval, then (x_L, H) of :func:`clearances`: the tops of the
+    blocks whose right end x_b lies in (start, x_L], start = max(x_L -
+    CLEARANCE_REACH, x0 for the first foothold, else the left end of the
+    previous foothold's interval), H their highest if above the landing
+    top, else -inf."""
+    for i in range(seq.size):
+        k = seq[i]
+        xl, h = tops[k, 0], tops[k, 2]
+        start = max(xl - CLEARANCE_REACH, x0 if i == 0 else safe[seq[i - 1], 0])
+        H = -np.inf
+        for b in range(blocks.shape[0]):
+            xb = blocks[b, 1]
+            if start < xb <= xl + 1e-12:
+                H = max(H, blocks[b, 2])
+        out[i, 0], out[i, 1] = safe[k, 0], safe[k, 1]
+        out[i, 2], out[i, 3] = xl, (H if H > h else -np.inf)
+
+
+@njit(cache=True)
+def _sequence_of_kernel(safe, x, tol, out):
+    """:meth:`Regions.sequence_of` into ``out``: per foothold the first
+    interval nearest it (distance max(a - x, x - b)); False if one is
+    farther than ``tol`` from every interval."""
+    for i in range(x.size):
+        best, gap = 0, np.inf
+        for k in range(safe.shape[0]):
+            g = max(safe[k, 0] - x[i], x[i] - safe[k, 1])
+            if g < gap:
+                best, gap = k, g
+        if gap > tol:
+            return False
+        out[i] = best
+    return True
+
+
+def load_kernels():
+    """Load (or compile) the kernel of :meth:`Regions.sequence_of`, which a
+    replan calls only when there is a previous plan to shift: a warm-up's
+    plans have none."""
+    out = np.empty(1, dtype=np.int64)
+    return _sequence_of_kernel(np.array([[0.0, 1.0]]), np.array([0.5]), 1e-6, out)
 
 
 def sequences(z0, view, N, x_end, limits, v_range):

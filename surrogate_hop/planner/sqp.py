@@ -1148,6 +1148,7 @@ class SQPSolver:
                     "diagonal of the initial Hessian model)")
             self._hessian0 = h0.copy()
         self._B = np.empty((n, n))
+        self._B0 = np.diag(np.ones(n) if self._hessian0 is None else self._hessian0)
         self.reset_hessian()
 
         self._build_qp(osqp_settings)
@@ -1235,9 +1236,7 @@ class SQPSolver:
 
     def reset_hessian(self):
         """Restart the quasi-Newton model from ``diag(hessian0)`` or ``I``."""
-        self._B[...] = 0.0
-        diag = 1.0 if self._hessian0 is None else self._hessian0
-        np.fill_diagonal(self._B, diag)
+        np.copyto(self._B, self._B0)
         # The identity gets rescaled at the first update; a user diagonal not.
         self._fresh = self._hessian0 is None
 

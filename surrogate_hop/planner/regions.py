@@ -45,13 +45,6 @@ DEFAULT_CONTROLS = (np.radians(15.0), 1.0, 1.0)  # theta, Pb, Pt of a cold start
 CLEARANCE_REACH = 1.5        # blocks this far before a foothold's block can be under the foot
 
 
-def block_tops_of(view, intervals):
-    """Block top [x_left, x_right, height] under each safe interval."""
-    blocks = view.blocks
-    mid = 0.5 * (intervals[:, 0] + intervals[:, 1])
-    return blocks[np.searchsorted(blocks[:, 0], mid, side="right") - 1]
-
-
 @lru_cache(maxsize=8)
 def _theta_grid(theta_lo, theta_hi):
     """cos and sin of the seven leg angles first_foothold_range tries."""
@@ -279,8 +272,9 @@ class Regions:
 
 @njit(cache=True)
 def _tops_kernel(blocks, safe, tops, heights):
-    """:func:`block_tops_of` into ``tops``, and their heights: the block
-    whose left end is the last at or before each interval's middle."""
+    """The block top [x_left, x_right, height] under each safe interval
+    into ``tops``, and their heights: the block whose left end is the last
+    at or before the interval's middle."""
     for k in range(safe.shape[0]):
         mid = 0.5 * (safe[k, 0] + safe[k, 1])
         j = np.searchsorted(blocks[:, 0], mid, side="right") - 1

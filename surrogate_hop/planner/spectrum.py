@@ -31,7 +31,7 @@ the classical way (Golub and Van Loan, *Matrix Computations*, 4th ed.,
    quotient;
 4. the vectors back in ``A``'s coordinates through the reflectors.
 
-At n = 24 this takes about 30 us where numpy's ``eigh`` (LAPACK ``dsyevd``)
+At n = 24 this takes about 22 us where numpy's ``eigh`` (LAPACK ``dsyevd``)
 and the product ``V max(|Lambda|, f) V'`` took 44 us (``bench/``: on the
 Hessians of nine benchmark runs; the two ``B`` agree to 5e-15 relative).
 
@@ -76,18 +76,29 @@ def tridiagonalise(A, d, e, V, tau, p):
         Workspace.
     """
     n = A.shape[0]
+    # The whole trailing block is kept (symmetric: the two products of an
+    # entry and its mirror are the same), so that the products below are
+    # axpys along rows, and they run over row views from index 0: numba
+    # vectorises a loop over range(m), not over range(lo, hi) (its index
+    # might be negative there). 6.8 -> 5.0 us at n = 24.
+    for i in range(n):
+        for j in range(i + 1, n):
+            A[j, i] = A[i, j]
     for k in range(n - 2):
         d[k] = A[k, k]
         alpha = A[k, k + 1]
+        m = n - k - 1            # the trailing block's order
+        tail = A[k, k + 2:]
         s = 0.0
-        for i in range(k + 2, n):
-            s += A[k, i] * A[k, i]
-        V[k, k + 1] = 1.0
+        for i in range(m - 1):
+            s += tail[i] * tail[i]
+        vk = V[k, k + 1:]
+        vk[0] = 1.0
         if s == 0.0:
             tau[k] = 0.0
             e[k] = alpha
-            for i in range(k + 2, n):
-                V[k, i] = 0.0
+            for i in range(1, m):
+                vk[i] = 0.0
             continue
         # H_k maps A[k, k+1:] to (beta, 0, ..., 0), beta = -sign(alpha) |x|
         norm = math.sqrt(alpha * alpha + s)
@@ -95,31 +106,31 @@ def tridiagonalise(A, d, e, V, tau, p):
         t = (beta - alpha) / beta
         tau[k] = t
         scale = 1.0 / (alpha - beta)
-        for i in range(k + 2, n):
-            V[k, i] = A[k, i] * scale
+        for i in range(m - 1):
+            vk[i + 1] = tail[i] * scale
         e[k] = beta
         # the trailing block A22 <- H_k A22 H_k = A22 - v w' - w v', with
         # p = tau A22 v and w = p - (tau p'v / 2) v
-        for i in range(k + 1, n):
-            p[i] = 0.0
-        for j in range(k + 1, n):
-            vj = V[k, j]
-            s2 = A[j, j] * vj
-            for i in range(j + 1, n):
-                s2 += A[j, i] * V[k, i]
-                p[i] += A[j, i] * vj
-            p[j] += s2
+        pk = p[k + 1:]
+        for i in range(m):
+            pk[i] = 0.0
+        for j in range(m):
+            vj = vk[j]
+            row = A[k + 1 + j, k + 1:]
+            for i in range(m):
+                pk[i] += row[i] * vj
         pv = 0.0
-        for i in range(k + 1, n):
-            p[i] *= t
-            pv += p[i] * V[k, i]
+        for i in range(m):
+            pk[i] *= t
+            pv += pk[i] * vk[i]
         c = 0.5 * t * pv
-        for i in range(k + 1, n):
-            p[i] -= c * V[k, i]
-        for j in range(k + 1, n):
-            vj, pj = V[k, j], p[j]
-            for i in range(j, n):
-                A[j, i] -= V[k, i] * pj + p[i] * vj
+        for i in range(m):
+            pk[i] -= c * vk[i]
+        for j in range(m):
+            vj, pj = vk[j], pk[j]
+            row = A[k + 1 + j, k + 1:]
+            for i in range(m):
+                row[i] -= vk[i] * pj + pk[i] * vj
     for k in range(max(n - 2, 0), n):
         tau[k] = 0.0
     if n >= 2:
@@ -345,20 +356,24 @@ def floor_spectrum_with(A, floor_rel, floor_abs, B, max_sweeps):
         # v = Q y = H_0 (H_1 (... H_{n-3} y))
         for i in range(n):
             v[i] = Y[k, i]
+        # (over row views from index 0, so that the axpys vectorise: see
+        # tridiagonalise)
         for r in range(n - 3, -1, -1):
             if tau[r] == 0.0:
                 continue
+            vr, tv = V[r, r + 1:], v[r + 1:]
             s = 0.0
-            for i in range(r + 1, n):
-                s += V[r, i] * v[i]
+            for i in range(n - r - 1):
+                s += vr[i] * tv[i]
             s *= tau[r]
-            for i in range(r + 1, n):
-                v[i] -= s * V[r, i]
+            for i in range(n - r - 1):
+                tv[i] -= s * vr[i]
         coef = max(abs(rq), floor) - rq
         for i in range(n):
             ci = coef * v[i]
-            for j in range(i, n):
-                B[i, j] += ci * v[j]
+            Bi, vi = B[i, i:], v[i:]
+            for j in range(n - i):
+                Bi[j] += ci * vi[j]
         k += 1
     _symmetric_from_upper(B, B)
     return lam[0], floor, TRIDIAGONAL

@@ -263,8 +263,12 @@ def build_parser():
                     "on fresh samples): error on fresh exact points against time per step. "
                     "Whole runs: surrogate against exact-map planner. Plain scipy: SLSQP on "
                     "solve_ivp for a few replans. Prints tables, writes JSON, markdown and a figure.")
-    p.add_argument("--terrains", nargs="+", default=["stones:0", "stairs:1", "mixed:0"],
-                   help="kind:seed pairs for the whole runs (default stones:0 stairs:1 mixed:0)")
+    # compare.DEFAULT_TERRAINS (not imported here: it loads the planner)
+    default_terrains = [f"{kind}:{seed}" for kind in ("stones", "stairs", "mixed")
+                        for seed in (0, 1, 2)]
+    p.add_argument("--terrains", nargs="+", default=default_terrains,
+                   help="kind:seed pairs for the whole runs, each run by both planners "
+                        f"(default {' '.join(default_terrains)})")
     p.add_argument("--scipy-replans", type=int, default=2,
                    help="plain-scipy replans to time, each several seconds (default 2; 0 skips)")
     p.add_argument("--out", default="compare", help="output folder (default ./compare)")

@@ -26,7 +26,11 @@ from .terrain import Terrain
 
 FRESH_SEED = 7                 # Sobol seed of the fresh test points (the fit used 0)
 FIT_POINTS = 2 ** 17           # exact steps behind the low-degree comparison fits
-DEFAULT_TERRAINS = (("stones", 0), ("stairs", 1), ("mixed", 0))
+# three of each kind: about 150 replans per planner, so that the pooled
+# replan medians (and their ratio) move by a few per cent between runs, not
+# by the 30 % that one terrain's 16 replans can
+DEFAULT_TERRAINS = tuple((kind, seed) for kind in ("stones", "stairs", "mixed")
+                         for seed in (0, 1, 2))
 SCIPY_REPLANS = 2              # plain-scipy replans timed (each takes seconds)
 
 
@@ -119,6 +123,7 @@ def runs_table(terrains=DEFAULT_TERRAINS, progress=print):
             r = run(terr, planner=models[planner])
             t = r.plan_times()
             rows.append({"terrain": kind, "seed": seed, "planner": planner,
+                         "replan_times_s": [float(v) for v in t],
                          "arrived": bool(r.success), "status": r.status, "steps": len(r.steps),
                          "mcot": r.mcot, "replan_median_s": float(np.median(t)),
                          "replan_p99_s": float(np.percentile(t, 99)),
@@ -129,7 +134,26 @@ def runs_table(terrains=DEFAULT_TERRAINS, progress=print):
     for r in rows:
         ref = exact_rows[(r["terrain"], r["seed"])]
         r["mcot_vs_exact"] = (r["mcot"] / ref["mcot"] - 1) if (r["arrived"] and ref["arrived"]) else None
+        r["speedup_vs_exact"] = ref["replan_median_s"] / r["replan_median_s"]
     return rows
+
+
+def runs_summary(rows):
+    """Per planner over all its runs: arrived, mean MCOT of the arrived,
+    replans, and the median and p99 of all their replan times pooled; the
+    surrogate's speed-up is the ratio of the pooled medians."""
+    out = {}
+    for planner in ("surrogate", "exact"):
+        mine = [r for r in rows if r["planner"] == planner]
+        t = np.concatenate([r["replan_times_s"] for r in mine])
+        arrived = [r for r in mine if r["arrived"]]
+        out[planner] = {"runs": len(mine), "arrived": len(arrived),
+                        "mean_mcot": float(np.mean([r["mcot"] for r in arrived])) if arrived else None,
+                        "replans": int(t.size), "replan_median_s": float(np.median(t)),
+                        "replan_p99_s": float(np.percentile(t, 99))}
+    out["speedup_vs_exact"] = (out["exact"]["replan_median_s"]
+                               / out["surrogate"]["replan_median_s"])
+    return out
 
 
 def scipy_replans(k=SCIPY_REPLANS, progress=print):
@@ -230,8 +254,9 @@ def check_arguments(terrains, scipy_replan_count):
 def compare(terrains=DEFAULT_TERRAINS, scipy_replan_count=SCIPY_REPLANS, progress=print):
     """All three tables as one dict (see the module docstring)."""
     terrains, scipy_replan_count = check_arguments(terrains, scipy_replan_count)
-    return {"step_map": step_map_table(progress=progress),
-            "runs": runs_table(terrains, progress=progress),
+    step_map = step_map_table(progress=progress)
+    runs = runs_table(terrains, progress=progress)
+    return {"step_map": step_map, "runs": runs, "runs_summary": runs_summary(runs),
             "scipy_replans": scipy_replans(scipy_replan_count, progress=progress) if scipy_replan_count else []}
 
 
@@ -252,14 +277,26 @@ def format_tables(result):
                    f"{r['speedup_vs_scipy']:,.0f} | " + " | ".join(f"{v:.1e}" for v in r["p99"])
                    + f" | {r['max'][0]:.1e} |")
     out += ["", "Whole runs (horizon 4)", "",
-            "| terrain | seed | planner | arrived | steps | MCOT | vs exact | replan median | replan p99 | repairs | exact steps/replan |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "| terrain | seed | planner | arrived | steps | MCOT | vs exact | replan median | x faster than exact | replan p99 | repairs | exact steps/replan |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in result["runs"]:
         vs = "-" if r["mcot_vs_exact"] is None else f"{100 * r['mcot_vs_exact']:+.2f}%"
+        faster = "-" if r["planner"] == "exact" else f"{r['speedup_vs_exact']:.1f}"
         out.append(f"| {r['terrain']} | {r['seed']} | {r['planner']} | "
                    f"{r['arrived'] if r['arrived'] else r['status']} | {r['steps']} | {r['mcot']:.4f} | {vs} | "
-                   f"{_ms(r['replan_median_s'])} | {_ms(r['replan_p99_s'])} | "
+                   f"{_ms(r['replan_median_s'])} | {faster} | {_ms(r['replan_p99_s'])} | "
                    f"{r['repairs']} | {r['exact_steps_per_replan']:.1f} |")
+    summary = result.get("runs_summary")
+    if summary:
+        out += ["", "All runs pooled", "",
+                "| planner | arrived | mean MCOT | replans | replan median | replan p99 | x faster than exact |",
+                "| --- | --- | --- | --- | --- | --- | --- |"]
+        for planner in ("surrogate", "exact"):
+            sm = summary[planner]
+            mcot = "-" if sm["mean_mcot"] is None else f"{sm['mean_mcot']:.4f}"
+            faster = f"{summary['speedup_vs_exact']:.1f}" if planner == "surrogate" else "-"
+            out.append(f"| {planner} | {sm['arrived']}/{sm['runs']} | {mcot} | {sm['replans']} | "
+                       f"{_ms(sm['replan_median_s'])} | {_ms(sm['replan_p99_s'])} | {faster} |")
     if result["scipy_replans"]:
         out += ["", "Plain scipy (SLSQP on solve_ivp, one start) against this package's replan, same apex",
                 "", "| apex x | N | scipy time | scipy cost | exact planner time | surrogate planner time | x faster (surrogate vs scipy) |",

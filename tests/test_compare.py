@@ -6,6 +6,8 @@ import sys
 import numpy as np
 import pytest
 
+from surrogate_hop import compare
+from surrogate_hop.cli import build_parser
 from surrogate_hop.planner import run
 from surrogate_hop.planner.check import EXACT_STEP_BUDGET
 from surrogate_hop.planner.horizon import HorizonPlanner
@@ -78,3 +80,19 @@ def test_compare_command_runs(tmp_path):
     assert shipped["speedup_vs_scipy"] > 1.0
     assert (tmp_path / "compare.png").stat().st_size > 10_000
     assert res["runs"][0]["arrived"] and res["runs"][1]["arrived"]
+
+
+def test_the_cli_default_terrains_are_compares():
+    args = build_parser().parse_args(["compare"])
+    assert [tuple(t.split(":")) for t in args.terrains] == [
+        (kind, str(seed)) for kind, seed in compare.DEFAULT_TERRAINS]
+
+
+def test_the_pooled_speed_up_is_the_ratio_of_pooled_medians():
+    rows = [{"planner": p, "arrived": True, "mcot": m, "replan_times_s": t}
+            for p, m, t in (("surrogate", 0.25, [1.0, 2.0, 3.0]), ("exact", 0.26, [40.0, 50.0]),
+                            ("surrogate", 0.27, [4.0]), ("exact", 0.28, [60.0, 70.0]))]
+    s = compare.runs_summary(rows)
+    assert s["surrogate"]["replans"] == 4 and s["surrogate"]["replan_median_s"] == 2.5
+    assert s["exact"]["replan_median_s"] == 55.0 and s["speedup_vs_exact"] == 22.0
+    assert s["surrogate"]["mean_mcot"] == 0.26 and s["exact"]["arrived"] == 2

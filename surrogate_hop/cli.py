@@ -131,7 +131,6 @@ def _cmd_compare(args):
 
     from . import compare
 
-    log = (lambda msg: None) if args.quiet else (lambda msg: print(f"... {msg}", file=sys.stderr))
     try:
         terrains = [(kind, int(seed)) for kind, seed in (t.split(":") for t in args.terrains)]
     except ValueError:
@@ -139,7 +138,28 @@ def _cmd_compare(args):
     # before any work: the step-map table alone takes seconds
     terrains, replans = compare.check_arguments(terrains, args.scipy_replans)
     os.makedirs(args.out, exist_ok=True)
-    result = compare.compare(terrains, replans, progress=log)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=compare.task_count(terrains, replans), unit="task", file=sys.stderr,
+                   dynamic_ncols=True)
+
+    started = []
+
+    def progress(msg):
+        # a task starts: the one before it is done
+        if bar is not None:
+            if started:
+                bar.update(1)
+            started.append(msg)
+            bar.set_description(msg)
+
+    try:
+        result = compare.compare(terrains, replans, progress=progress)
+    finally:
+        if bar is not None:
+            bar.update(bar.total - bar.n)
+            bar.close()
     text = compare.format_tables(result)
     print(text)
     paths = [os.path.join(args.out, name) for name in ("compare.json", "compare.md")]

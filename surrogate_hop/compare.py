@@ -75,6 +75,7 @@ def median_time(fn, repeats=3):
 
 def step_map_table(n=4096, n_scipy=200, progress=print):
     """Errors on fresh exact samples and time per step for each method."""
+    progress("step map: timing the numba map and scipy's solve_ivp on fresh points")
     sur = surrogate.load()
     box = dataset.Box(sur.domain.low, sur.domain.high)
     Q = box.to_inputs(dataset.design(n, FRESH_SEED, "sobol"))
@@ -251,8 +252,15 @@ def check_arguments(terrains, scipy_replan_count):
     return pairs, int(scipy_replan_count)
 
 
+def task_count(terrains, scipy_replan_count):
+    """How many times :func:`compare` calls ``progress``: once as each task
+    starts (two for the step map, one per run, one per scipy replan)."""
+    return 2 + 2 * len(terrains) + scipy_replan_count
+
+
 def compare(terrains=DEFAULT_TERRAINS, scipy_replan_count=SCIPY_REPLANS, progress=print):
-    """All three tables as one dict (see the module docstring)."""
+    """All three tables as one dict (see the module docstring); ``progress``
+    is called with a message as each task starts (:func:`task_count`)."""
     terrains, scipy_replan_count = check_arguments(terrains, scipy_replan_count)
     step_map = step_map_table(progress=progress)
     runs = runs_table(terrains, progress=progress)

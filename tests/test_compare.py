@@ -68,9 +68,11 @@ def test_surrogate_planner_exact_step_budget(flat_runs):
 
 def test_compare_command_runs(tmp_path):
     r = subprocess.run([sys.executable, "-m", "surrogate_hop.cli", "compare", "--terrains",
-                        "flat:0", "--scipy-replans", "0", "--quiet", "--out", str(tmp_path)],
+                        "flat:0", "--scipy-replans", "0", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
+    # the progress bar counts every task: the step map's two, the two runs
+    assert compare.task_count([("flat", 0)], 0) == 4 and "4/4 [" in r.stderr
     res = json.loads((tmp_path / "compare.json").read_text())
     methods = {row["method"]: row for row in res["step_map"]}
     shipped = next(v for k, v in methods.items() if "shipped" in k)

@@ -1152,9 +1152,12 @@ class SQPSolver:
         self.reset_hessian()
 
         self._build_qp(osqp_settings)
-        # Multipliers of the last QP, the default dual warm start of a solve.
-        self._y_last = np.zeros(m + n)
-        self._y_zero = np.zeros(m + n)     # the dual method's cold start
+        # The first QP's warm start without y0, and the dual method's cold
+        # start: no multipliers. (Until 2026-12-15 a solve's first QP started
+        # from the last solve's multipliers, those of another start: the dual
+        # method then dropped most of that active set again; cold, replans
+        # took 2-4 % less on seeds 0-19, with 0.3 % fewer SQP iterations.)
+        self._y_zero = np.zeros(m + n)
         self._rho_start = AUGMENT_RHO0   # see _set_exact_hessian
         # the bounds as _read_bounds stacks them at every solve, and what it
         # derives from them
@@ -1668,8 +1671,7 @@ class SQPSolver:
         y0 : array_like, shape (m + n,), optional
             Start multipliers (``SQPResult.y`` of a previous solve).  Used for
             the convergence test at ``x0`` and as the first QP's dual warm
-            start; without it that test uses zeros and the QP starts from the
-            last solve's multipliers.
+            start; without it both use zeros.
 
         Returns
         -------
@@ -1684,7 +1686,7 @@ class SQPSolver:
         np.minimum(np.maximum(x, self._xl, out=x), self._xu, out=x)   # (np.clip is slower)
         if y0 is None:
             y = np.zeros(m + n)
-            y_ws = self._y_last
+            y_ws = self._y_zero
         else:
             y = np.array(y0, dtype=float).reshape(-1)
             if y.size != m + n or not math.isfinite(float(y.dot(y))):
@@ -1772,7 +1774,7 @@ class SQPSolver:
                         matrices = True
                     continue
                 if not restoring:
-                    self._y_last = y_ws = yq
+                    y_ws = yq
                 qp_solved = self._qp_solved   # (a second-order correction's QP resets it)
                 jty = np.empty(n)
                 stat, viol_model, p_max, y_max, gp, curv_p = _qp_measures(

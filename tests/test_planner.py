@@ -532,6 +532,38 @@ def test_warm_up_loads_the_kernels_a_run_needs_in_a_fresh_process():
     assert out.stdout.split() == ["1"] * 49
 
 
+def test_evaluating_into_the_sqps_buffers_changes_nothing(monkeypatch):
+    """The NLP evaluates into the SQP's three buffer sets (the current
+    point's, a trial's, a second-order correction's) instead of returning
+    its own arrays for the SQP to copy: whole runs give the same steps and
+    counters to the bit, with second-order corrections among them."""
+    model = make_model("surrogate")
+    terr = Terrain.generate("stairs", seed=3)
+    socs = []
+    real_soc = SQPSolver._second_order_correction
+
+    def counted(self, *args):
+        out = real_soc(self, *args)
+        socs.append(out is not None)
+        return out
+
+    monkeypatch.setattr(SQPSolver, "_second_order_correction", counted)
+    into = run(terr, planner=model)
+
+    class Copying(SQPSolver):
+        """The solver as for a problem without evaluate_into."""
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self._evaluate_into = self._slots = None
+
+    monkeypatch.setattr(horizon, "SQPSolver", Copying)
+    copied = run(terr, planner=model)
+    assert sum(socs) > 0
+    assert into.mcot == copied.mcot and into.counters == copied.counters
+    assert [s["foothold"] for s in into.steps] == [s["foothold"] for s in copied.steps]
+
+
 def test_every_solver_a_run_needs_is_set_up_before_its_first_replan(monkeypatch):
     """run() sets up the QP of every (N, terminal) a replan may ask for
     before the first one (HorizonPlanner.prepare): no replan pays for a

@@ -211,6 +211,8 @@ def _rows_kernel(z0, W, Ym, J, G, JG, hb, hc, cb, cc, clear_x, clear_h, final,
     Bf = B.reshape(-1)
     for k in range(take.shape[0]):
         jac_data[k] = Bf[take[k]]
+    for k in range(take.shape[0], jac_data.size):
+        jac_data[k] = 1.0   # the terminal rows': d x_N / d x_N, ...
     return E_sum / dist + cost_sum
 
 
@@ -509,16 +511,22 @@ class HorizonNLP:
 
     # -- evaluation ----------------------------------------------------------------
     def evaluate(self, w):
+        f = self.evaluate_into(w, self.grad, self.c, self.jac_data)
+        return f, self.grad, self.c, self.jac_data
+
+    def evaluate_into(self, w, grad, c, jac_data):
+        """:meth:`evaluate` into the given arrays (the SQP's own buffers:
+        ``sqp.SQPProblem``); returns f."""
         self.evaluations += 1
         W = w.reshape(self.N, NV)
         _inputs_kernel(self.z0, W, self.S)
         self.model.evaluate_into(self.S, self.Ym, self.J, self.G, self.JG)
         hb, hcoef, cb, ccoef = self._pp
         f = _rows_kernel(self.z0, W, self.Ym, self.J, self.G, self.JG, hb, hcoef, cb, ccoef,
-                         self.clear_x, self.clear_h, self.terminal == FINAL, self.c,
-                         self.block, self._take, self.jac_data, self.grad)
+                         self.clear_x, self.clear_h, self.terminal == FINAL, c,
+                         self.block, self._take, jac_data, grad)
         self._w_evaluated = w.copy()
-        return f, self.grad, self.c, self.jac_data
+        return f
 
     def hessian(self, w, y_c):
         """Dense Hessian of the Lagrangian f + y_c' c at ``w`` (module doc)."""

@@ -533,6 +533,11 @@ class SQPProblem(Protocol):
         jac_data : ndarray, shape (nnz,)
             ``dc[jac_rows[k]] / dx[jac_cols[k]]``.  The solver copies all
             outputs, so ``evaluate`` may reuse its output buffers.
+
+        A problem may also have ``evaluate_into(x, g, c, jd) -> f``, which
+        writes every entry of ``grad_f``, ``c`` and ``jac_data`` into the
+        given float arrays of those shapes; the solver then evaluates into
+        buffers of its own and copies nothing.
         """
         ...
 
@@ -1158,6 +1163,11 @@ class SQPSolver:
         # method then dropped most of that active set again; cold, replans
         # took 2-4 % less on seeds 0-19, with 0.3 % fewer SQP iterations.)
         self._y_zero = np.zeros(m + n)
+        # evaluate_into's buffer sets (_evaluate), if the problem has it
+        self._evaluate_into = getattr(problem, "evaluate_into", None)
+        self._slots = (None if self._evaluate_into is None else
+                       [(np.empty(n), np.empty(m), np.empty(rows.size)) for _ in range(3)])
+        self._current_slot = 0
         self._rho_start = AUGMENT_RHO0   # see _set_exact_hessian
         # the bounds as _read_bounds stacks them at every solve, and what it
         # derives from them
@@ -1249,20 +1259,29 @@ class SQPSolver:
         return self._B.copy()
 
     # -- evaluation and measures --------------------------------------------
-    def _evaluate(self, x, at_start=False):
-        """Call ``problem.evaluate``; copies, checks shapes, None if not finite."""
+    def _evaluate(self, x, at_start=False, slot=0):
+        """Call ``problem.evaluate`` (copies, checks shapes) or, where the
+        problem has it, ``evaluate_into`` buffer set ``slot``; None if not
+        finite.
+
+        Three buffer sets serve a solve: the current point's, a line-search
+        trial's and a second-order correction's (:meth:`_next_slot`)."""
         self._n_eval += 1
-        f, g, c, jd = self.problem.evaluate(x)
-        f = float(f)
-        g = np.array(g, dtype=float)
-        c = np.array(c, dtype=float)
-        jd = np.array(jd, dtype=float)
-        if (g.shape != (self.n,) or c.shape != (self.m,)
-                or jd.shape != (self.jac_nnz,)):
-            raise SurrogateHopError(
-                f"evaluate() returned grad_f {g.shape}, c {c.shape}, jac_data "
-                f"{jd.shape}; expected ({self.n},), ({self.m},), "
-                f"({self.jac_nnz},)")
+        if self._slots is not None:
+            g, c, jd = self._slots[slot]
+            f = float(self._evaluate_into(x, g, c, jd))
+        else:
+            f, g, c, jd = self.problem.evaluate(x)
+            f = float(f)
+            g = np.array(g, dtype=float)
+            c = np.array(c, dtype=float)
+            jd = np.array(jd, dtype=float)
+            if (g.shape != (self.n,) or c.shape != (self.m,)
+                    or jd.shape != (self.jac_nnz,)):
+                raise SurrogateHopError(
+                    f"evaluate() returned grad_f {g.shape}, c {c.shape}, jac_data "
+                    f"{jd.shape}; expected ({self.n},), ({self.m},), "
+                    f"({self.jac_nnz},)")
         if not _squares_finite(f, g, c, jd):
             if at_start:
                 raise SurrogateHopError(
@@ -1270,6 +1289,19 @@ class SQPSolver:
                     "start from a point where the model is defined")
             return None
         return f, g, c, jd
+
+    def _next_slot(self, skip):
+        """A buffer set for an evaluation that holds nothing still read:
+        ``skip`` = 1 for a line-search trial, 2 for a second-order
+        correction (while the trial's constraint values are read), past the
+        current point's."""
+        return (self._current_slot + skip) % 3
+
+    def _slot_of(self, g):
+        """The buffer set holding the gradient ``g`` (0 without buffers)."""
+        if self._slots is None:
+            return 0
+        return next(k for k, bufs in enumerate(self._slots) if bufs[0] is g)
 
     def _jt(self, jd, v):
         """``J' v`` from the Jacobian values, shape (n,)."""
@@ -1528,7 +1560,7 @@ class SQPSolver:
             return None
         xt = x + p2
         np.minimum(np.maximum(xt, self._xl, out=xt), self._xu, out=xt)
-        out = self._evaluate(xt)
+        out = self._evaluate(xt, slot=self._next_slot(2))
         if out is None:
             return None
         viol = self._violation_l1(out[2])
@@ -1586,7 +1618,7 @@ class SQPSolver:
             # The QP meets the bounds only to its tolerance; clip.
             xt = np.empty(x.size)
             _trial_point(x, p, alpha, xl, xu, xt)
-            out = self._evaluate(xt)
+            out = self._evaluate(xt, slot=self._next_slot(1))
             if out is None:                # left the model's domain: shrink hard
                 alpha *= BACKTRACK_MIN
                 continue
@@ -1701,6 +1733,7 @@ class SQPSolver:
         self._n_osqp = 0
         self._passed = None
 
+        self._current_slot = 0
         f, g, c, jd = self._evaluate(x, at_start=True)
         viol = self._violation_l1(c)
         feas = self._feasibility(c)     # of the current point, kept with it
@@ -1878,6 +1911,7 @@ class SQPSolver:
             keep_newton_hessian = (not restoring and alpha == 1.0 and recoveries == 0
                                    and dx_max <= HESSIAN_REUSE_STEP)
             x, f, g, c, jd, feas = x_new, f_new, g_new, c_new, jd_new, feas_new
+            self._current_slot = self._slot_of(g)
             if self._kkt_test(x, c, stat, y, feas):
                 status = "converged"
             elif self.stall_iterations is not None and stalled >= self.stall_iterations:

@@ -1298,10 +1298,12 @@ class SQPSolver:
         return (self._current_slot + skip) % 3
 
     def _slot_of(self, g):
-        """The buffer set holding the gradient ``g`` (0 without buffers)."""
+        """The buffer set of an accepted point, whose gradient is ``g``: a
+        trial's or a correction's (0 without buffers)."""
         if self._slots is None:
             return 0
-        return next(k for k, bufs in enumerate(self._slots) if bufs[0] is g)
+        k = self._next_slot(1)
+        return k if self._slots[k][0] is g else self._next_slot(2)
 
     def _jt(self, jd, v):
         """``J' v`` from the Jacobian values, shape (n,)."""
@@ -1358,12 +1360,8 @@ class SQPSolver:
     # -- QP ------------------------------------------------------------------
     def _step_bounds(self, c, x):
         """Fill the QP's ``l, u`` for a step from ``x``: the constraint rows'
-        linearised bounds ``c_l - c, c_u - c`` and the box ``x_l - x, x_u - x``;
-        returns the constraint rows' parts (views)."""
-        m = self.m
-        l, u = self._l, self._u
-        _step_bounds_kernel(self._cl, self._cu, self._xl, self._xu, c, x, l, u)
-        return l[:m], u[:m]
+        linearised bounds ``c_l - c, c_u - c`` and the box ``x_l - x, x_u - x``."""
+        _step_bounds_kernel(self._cl, self._cu, self._xl, self._xu, c, x, self._l, self._u)
 
     def _solve_qp(self, g, c, jd, x, matrices, p_ws, y_ws, hold=False):
         """Set up the QP at ``x`` and solve it (:meth:`_solve_qp_data`);
@@ -1372,10 +1370,10 @@ class SQPSolver:
         ``hold``: the violated rows' linearisations may keep their current
         violation (not grow it), so ``p = 0`` is feasible.
         """
-        l, u = self._l, self._u
         np.copyto(self._q, g)
-        lc, uc = self._step_bounds(c, x)
+        self._step_bounds(c, x)
         if hold:
+            lc, uc = self._l[:self.m], self._u[:self.m]
             np.minimum(lc, 0.0, out=lc)
             np.maximum(uc, 0.0, out=uc)
         # The pattern is frozen at setup: the data arrays must match it.

@@ -10,6 +10,7 @@ start has a usable plan, the later ones get a smaller budget, and stop as
 DOMINANCE_MARGIN of it, or as "unpromising" where, still far from
 feasible after a step, their cost exceeds it by UNPROMISING_MARGIN.
 """
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -205,7 +206,7 @@ class Candidate:
 
     @property
     def usable(self):
-        return self.max_violation <= FEASIBLE_TOL and np.isfinite(self.f)
+        return self.max_violation <= FEASIBLE_TOL and math.isfinite(self.f)
 
 
 @dataclass
@@ -429,8 +430,7 @@ class HorizonPlanner:
             if N not in targeted:
                 nlp.set_target(z0, view, target)
                 targeted.add(N)
-            nlp.set_start(regs.start_bounds(seq, z0[0]))
-            w_start = np.minimum(np.maximum(w_start, nlp.xl), nlp.xu)   # (np.clip is slower)
+            nlp.set_start(regs.start_bounds(seq, z0[0]))   # (solve clips w_start to them)
             if not warm:
                 solver.reset_hessian()
             solver.max_iter, solver.abandon, solver.stall_iterations = (

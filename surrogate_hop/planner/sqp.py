@@ -1741,6 +1741,13 @@ class SQPSolver:
         mu = 0.0
         iterations = 0
         tol_step = self.tol_step
+        # what every iteration reads, bound once (attribute reads add up)
+        max_iter, abandon, cost_ceiling = self.max_iter, self.abandon, self.cost_ceiling
+        cost_bound, stall_iterations = self.cost_bound, self.stall_iterations
+        exact_hessian = self.hessian_mode == "exact"
+        jac_rows, jac_cols, B = self._jac_rows, self._jac_cols, self._B
+        cl, cu, cl_iscale, cu_iscale = self._cl, self._cu, self._cl_iscale, self._cu_iscale
+        grad_work, row_work = self._grad_work, self._row_work
         stalled = 0   # consecutive restoration steps that could not remove STALL_FRACTION
         flat = 0      # consecutive steps that left the merit where it was
         short = 0     # consecutive short steps (ordinary or restoration)
@@ -1751,17 +1758,17 @@ class SQPSolver:
         y_restore = None       # the last restoration QP's multipliers
         keep_newton_hessian = False   # the last step was short: B serves again
         while status is None:
-            if iterations == self.max_iter:
+            if iterations == max_iter:
                 status = "max_iter"
                 break
-            if (self.abandon is not None and iterations >= self.abandon[0]
-                    and feas > self.abandon[1]):
+            if (abandon is not None and iterations >= abandon[0]
+                    and feas > abandon[1]):
                 # a multi-start can afford to drop a start that is still far
                 # from feasible after this many iterations
                 status = "abandoned"
                 break
-            if (self.cost_ceiling is not None and iterations >= CEILING_AFTER
-                    and f > self.cost_ceiling and feas > DOMINATED_FEAS):
+            if (cost_ceiling is not None and iterations >= CEILING_AFTER
+                    and f > cost_ceiling and feas > DOMINATED_FEAS):
                 status = "unpromising"
                 break
             iterations += 1
@@ -1771,7 +1778,7 @@ class SQPSolver:
             # The Newton Hessian is built where an ordinary QP needs it. An
             # iteration that starts with the restoration QP uses B only in
             # the penalty's curvature term, where the last one serves.
-            hessian_due = self.hessian_mode == "exact" and not keep_newton_hessian
+            hessian_due = exact_hessian and not keep_newton_hessian
             if hessian_due and stage != _RESTORE:
                 self._set_exact_hessian(x, y[:m], jd)
                 hessian_due = False
@@ -1809,8 +1816,7 @@ class SQPSolver:
                 qp_solved = self._qp_solved   # (a second-order correction's QP resets it)
                 jty = np.empty(n)
                 stat, viol_model, p_max, y_max, gp, curv_p = _qp_measures(
-                    jd, self._jac_rows, self._jac_cols, g, c, p, yq, self._B, self._cl,
-                    self._cu, jty, self._grad_work, self._row_work)
+                    jd, jac_rows, jac_cols, g, c, p, yq, B, cl, cu, jty, grad_work, row_work)
                 # KKT test at the current point with the new multipliers (a
                 # restoration step is taken only at an infeasible point).
                 if not restoring and self._kkt_test(x, c, stat, yq, feas):
@@ -1823,7 +1829,7 @@ class SQPSolver:
                     # gradient vanishes, say). A multi-start drops the
                     # start; otherwise move on the objective instead,
                     # holding the violation.
-                    if self.stall_iterations is not None:
+                    if stall_iterations is not None:
                         status = "infeasible"
                         break
                     stage = _HOLD
@@ -1834,11 +1840,11 @@ class SQPSolver:
                     self._passed = None    # measures not computed: see below
                     status = "converged" if feas <= self.tol_feas else "infeasible"
                     break
-                dominance_test = (self.cost_bound is not None and qp_solved and not restoring
+                dominance_test = (cost_bound is not None and qp_solved and not restoring
                                   and feas <= DOMINATED_FEAS)
                 # the model's curvature along p, where it is needed
                 curv = curv_p if viol > 0.0 or dominance_test else 0.0
-                if dominance_test and f + min(gp + 0.5 * curv, 0.0) > self.cost_bound:
+                if dominance_test and f + min(gp + 0.5 * curv, 0.0) > cost_bound:
                     status = "dominated"
                     break
                 mu_needed = (1.0 + MERIT_MARGIN_REL) * y_max + MERIT_MARGIN_ABS
@@ -1899,9 +1905,8 @@ class SQPSolver:
             # model says remains (the next QP's warm start)
             jty_new, p_ws = np.empty(n), np.empty(n)
             stat, feas_new, dx_max = _accepted_measures(
-                jd_new, self._jac_rows, self._jac_cols, g_new, y, c_new, x_new, x, p, alpha,
-                self._cl, self._cu, self._cl_iscale, self._cu_iscale, jty_new,
-                self._grad_work, p_ws)
+                jd_new, jac_rows, jac_cols, g_new, y, c_new, x_new, x, p, alpha, cl, cu,
+                cl_iscale, cu_iscale, jty_new, grad_work, p_ws)
             if self.hessian_mode == "bfgs":
                 # both gradients of the Lagrangian with the same multipliers
                 jty_old = jty if qp_solved else self._jt(jd, y[:m])
@@ -1912,10 +1917,10 @@ class SQPSolver:
             self._current_slot = self._slot_of(g)
             if self._kkt_test(x, c, stat, y, feas):
                 status = "converged"
-            elif self.stall_iterations is not None and stalled >= self.stall_iterations:
+            elif stall_iterations is not None and stalled >= stall_iterations:
                 status = "infeasible"
-            elif self.stall_iterations is not None and (flat >= self.stall_iterations or
-                                                        short >= self.stall_iterations):
+            elif stall_iterations is not None and (flat >= stall_iterations or
+                                                   short >= stall_iterations):
                 status = "stalled"
 
         # Measures at the returned pair: those of the passing KKT test, or

@@ -245,6 +245,8 @@ def check_arguments(terrains, scipy_replan_count):
                 f"terrains are (kind, seed) pairs, e.g. ('stones', 0); got {pair!r}") from None
         Terrain.generate(kind, seed=seed)   # an unknown kind or bad seed says so here
         pairs.append((kind, seed))
+    if not pairs:
+        raise SurrogateHopError("compare needs at least one terrain for its whole runs")
     if isinstance(scipy_replan_count, bool) or not isinstance(scipy_replan_count, (int, np.integer)) \
             or scipy_replan_count < 0:
         raise SurrogateHopError(f"the plain-scipy replan count must be a whole number >= 0, "

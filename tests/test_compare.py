@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from surrogate_hop import compare
+from surrogate_hop.errors import SurrogateHopError
 from surrogate_hop.cli import build_parser
 from surrogate_hop.planner import run
 from surrogate_hop.planner.check import EXACT_STEP_BUDGET
@@ -98,3 +99,8 @@ def test_the_pooled_speed_up_is_the_ratio_of_pooled_medians():
     assert s["surrogate"]["replans"] == 4 and s["surrogate"]["replan_median_s"] == 2.5
     assert s["exact"]["replan_median_s"] == 55.0 and s["speedup_vs_exact"] == 22.0
     assert s["surrogate"]["mean_mcot"] == 0.26 and s["exact"]["arrived"] == 2
+
+
+def test_compare_without_terrains_is_an_error_before_any_work():
+    with pytest.raises(SurrogateHopError, match="at least one terrain"):
+        compare.check_arguments([], 0)

@@ -190,11 +190,9 @@ class Regions:
 
     A replan asks the same view for the sequences of every N and for the
     boxes, clearances and cold start of every sequence; this holds what
-    they share (the safe intervals, the block top under each, the blocks'
-    right ends) as Python floats, the form that is cheapest for the
-    handful of intervals in a preview, and as arrays for the sequence
-    search's kernel. The module's functions of the same names build one
-    for a single call.
+    they share (the safe intervals, the block top under each, the blocks)
+    as the arrays its kernels read: each query is one kernel call. The
+    module's functions of the same names build one for a single call.
     """
 
     def __init__(self, view):

@@ -279,13 +279,14 @@ def _ms(seconds):
 def format_tables(result):
     """The printed report (markdown tables)."""
     out = ["Step map: error on fresh exact samples (where the planner may use the models) "
-           "and time per step", "",
-           "| method | time/step | x vs scipy | p99 dx | p99 xd_next | p99 y_rel_next | p99 E | max dx |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "and time per step; each output's error as RMS / p99 / max", "",
+           "| method | time/step | x vs scipy | "
+           + " | ".join(exact.OUTPUT_COLUMNS) + " |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in result["step_map"]:
+        errors = (f"{a:.1e} / {b:.1e} / {c:.1e}" for a, b, c in zip(r["rms"], r["p99"], r["max"]))
         out.append(f"| {r['method']} | {1e6 * r['time_per_step_s']:.2f} us | "
-                   f"{r['speedup_vs_scipy']:,.0f} | " + " | ".join(f"{v:.1e}" for v in r["p99"])
-                   + f" | {r['max'][0]:.1e} |")
+                   f"{r['speedup_vs_scipy']:,.0f} | " + " | ".join(errors) + " |")
     out += ["", "Whole runs (horizon 4)", "",
             "| terrain | seed | planner | arrived | steps | MCOT | vs exact | replan median | x faster than exact | replan p99 | repairs | exact steps/replan |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

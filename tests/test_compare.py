@@ -82,6 +82,14 @@ def test_compare_command_runs(tmp_path):
     assert np.all(np.array(deg2["p99"]) > 3 * np.array(shipped["p99"]))
     assert shipped["speedup_vs_scipy"] > 1.0
     assert (tmp_path / "compare.png").stat().st_size > 10_000
+    # the printed step-map table gives each output's RMS, p99 and max: those of the JSON
+    report = (tmp_path / "compare.md").read_text()
+    row = next(line for line in report.splitlines() if line.startswith(f"| {shipped['method']} |"))
+    cells = [c.strip() for c in row.strip("|").split("|")][3:]
+    assert len(cells) == 4
+    for k, cell in enumerate(cells):
+        assert [float(v) for v in cell.split(" / ")] == pytest.approx(
+            [shipped["rms"][k], shipped["p99"][k], shipped["max"][k]], rel=0.06)
     assert res["runs"][0]["arrived"] and res["runs"][1]["arrived"]
 
 

@@ -184,8 +184,8 @@ def scipy_replans(k=SCIPY_REPLANS, progress=print):
         _, target, _ = ref_planner.problems(z, view, terr.length, goal)
         regs = regions.Regions(view)
         v_range = (nlp.model.domain_low[1], nlp.model.domain_high[1])
-        nlp.set_problem(z, view, target, regs.foothold_boxes(best.sequence),
-                        regs.clearances(best.sequence, z[0]))
+        nlp.set_target(z, view, target)
+        nlp.set_start(regs.start_bounds(best.sequence, z[0]))
         seqs = dict(regs.sequences(z, best.N, target["x"], Limits(), v_range))
         w0 = np.clip(regs.cold_start(z, best.N, target["x"], seqs[best.sequence], v_range),
                      nlp.xl, nlp.xu)

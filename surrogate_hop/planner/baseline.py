@@ -109,7 +109,8 @@ def run_baseline(terr, planner="surrogate", *, surrogate=None, start=None, limit
         n = W_start.shape[0]
         rest = seq[-n:]
         nlp = HorizonNLP(n, model, limits, FINAL)
-        nlp.set_problem(z, terr, target, regs.foothold_boxes(rest), regs.clearances(rest, z[0]))
+        nlp.set_target(z, terr, target)
+        nlp.set_start(regs.start_bounds(rest, z[0]))
         solver = SQPSolver(nlp, max_iter=max_iter, tol_opt=1e-5, tol_feas=1e-9,
                            hessian="exact", osqp_settings=QP_SETTINGS)
         res = solver.solve(np.clip(W_start.reshape(-1), nlp.xl, nlp.xu))

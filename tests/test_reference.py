@@ -225,8 +225,12 @@ FAILURES = [
     # fast, low, steep leg, all braking, no thrust: takes off going down
     ((1.6, 1.0, D(5), 5, 0), BETA, NO_APEX),
     ((1.0, 1.05, D(5), 20, 0), BETA, NO_APEX),
-    # slow, low, all braking, no thrust: the spring cannot lift the leg to l = 1
-    ((0.8, 1.0, D(5), 5, 0), BETA, NO_TAKEOFF),
+    # slow, barely above the foot, all braking, no thrust: the leg stops
+    # compressing at delta ~ 0.002, where the spring, beta delta, cannot
+    # hold up gravity, so it shortens again at once (far from the takeoff
+    # boundary near delta ~ 2 cos(theta) / beta, where the status flips
+    # with rounding: (0.8, 1.0, D(5), 5, 0) gave no_apex on one processor)
+    ((0.3, math.cos(D(5)) + 0.02, D(5), 5, 0), BETA, NO_TAKEOFF),
     # leg nearly horizontal at touchdown: the hip falls to the ground
     ((0.3, 1.0, D(80), 0, 0), BETA, HIP_GROUND),
     # soft leg (beta = 1), near-vertical drop: the leg folds below 0.2

@@ -818,11 +818,13 @@ def test_stalled_restoration_stops_early():
 def test_a_multi_start_stops_where_the_merit_stops_falling():
     """Tolerances no iterate can meet (zero) keep the convergence tests from
     ever passing, as inaccurate QPs do on some planner starts. A standalone
-    solve goes on until its line search fails; a multi-start's solve stops
+    solve goes on until its line search fails or its iterations run out
+    (which comes first turns on rounding noise in the merit at the
+    optimum, and differs between processors); a multi-start's solve stops
     once the merit has stopped falling, sooner, at the same optimum."""
     settings = dict(max_iter=60, tol_opt=0.0, tol_feas=0.0, tol_step=0.0)
     full = SQPSolver(hs071(), **settings).solve(HS071_START)
-    assert full.status == "line_search_failed"
+    assert full.status in ("line_search_failed", "max_iter")
     cut = SQPSolver(hs071(), stall_iterations=sqp.STALL_ITERATIONS, **settings).solve(HS071_START)
     assert cut.status == "stalled"
     assert cut.iterations < full.iterations

@@ -5,6 +5,8 @@ package; errors a user can cause (SurrogateHopError, a missing file) are
 printed on one line and exit with status 2, an interrupt with 130.
 """
 import argparse
+import math
+import os
 import sys
 
 from . import __version__
@@ -20,8 +22,6 @@ def _add_common(p):
 
 def _cmd_run(args):
     import json
-    import math
-    import os
 
     from . import planner, plots
     from .planner.receding import check_options
@@ -29,6 +29,16 @@ def _cmd_run(args):
 
     # before any work: loading the kernels can take 30 s
     check_options(args.horizon, args.leg_length, args.extra_steps)
+    plant = planner.Plant(beta=args.plant_beta, force_scale=args.force_scale,
+                          angle_scale=args.angle_scale, apex_noise=args.noise,
+                          pushes=tuple(args.push), seed=args.noise_seed)
+    options = planner.PlannerOptions(foothold_backoff=args.foothold_backoff,
+                                     theta_backoff=math.radians(args.theta_backoff),
+                                     recovery=not args.no_recovery, max_steps=args.max_steps)
+    if args.baseline and not plant.nominal:
+        raise SurrogateHopError("--baseline executes on the nominal plant: drop the plant "
+                                "options (--noise, --plant-beta, --force-scale, "
+                                "--angle-scale, --push)")
     if args.terrain_file:
         terr = Terrain.from_json(args.terrain_file)
         name = os.path.splitext(os.path.basename(args.terrain_file))[0]
@@ -36,7 +46,7 @@ def _cmd_run(args):
         terr = Terrain.generate(args.terrain, seed=args.seed)
         name = f"{args.terrain}-{args.seed}"
     out = args.out or os.path.join("runs", name)
-    os.makedirs(out, exist_ok=True)
+    _writable_folder(out)
     # the model once, and its kernels loaded before the first apex, so that
     # the replan times are planning times
     model = planner.make_model(args.planner, args.surrogate)
@@ -65,16 +75,17 @@ def _cmd_run(args):
         else:
             result = planner.run(terr, planner=model, horizon=args.horizon,
                                  leg_length=args.leg_length, progress=progress,
-                                 extra_steps=args.extra_steps)
+                                 extra_steps=args.extra_steps, plant=plant, options=options)
     finally:
         if bar is not None:     # an error's line then starts a line of its own
             bar.close()
     rec = result.to_dict()
-    with open(os.path.join(out, "run.json"), "w") as fh:
-        json.dump(rec, fh, indent=1)
-    fig = plots.run_figure(rec, os.path.join(out, "run.png"))
+    text = json.dumps(rec, indent=1, allow_nan=False)
+    _write_whole(os.path.join(out, "run.json"), lambda path: _write_text(path, text))
+    fig = None if args.no_figure else _write_whole(
+        os.path.join(out, "run.png"), lambda path: plots.run_figure(rec, path))
     if args.json:
-        print(json.dumps(rec))
+        print(json.dumps(rec, allow_nan=False))
         return 0 if result.success else 1
     t = rec["plan_time_s"]
     rt = rec["realtime"]
@@ -84,9 +95,13 @@ def _cmd_run(args):
              if args.extra_steps else "")
     print(f"planner      {args.planner}, "
           + ("full-horizon baseline" if args.baseline else f"horizon {args.horizon:g}") + extra)
-    print(f"result       {'success' if result.success else 'FAILED: ' + rec['status']}, "
+    if not plant.nominal:
+        print(f"plant        {_describe_plant(plant)}")
+    stop = rec["status"] + (f" ({rec['status_detail']})" if rec["status_detail"] else "")
+    print(f"result       {'success' if result.success else 'FAILED: ' + stop}, "
           f"{len(rec['steps'])} steps, distance {rec['distance']:.3f}")
-    print(f"energy       {rec['energy']:.4f}   MCOT {rec['mcot']:.4f}")
+    mcot = "n/a" if rec["mcot"] is None else f"{rec['mcot']:.4f}"
+    print(f"energy       {rec['energy']:.4f}   MCOT {mcot}")
     if args.baseline and rec["steps"]:
         c = rec["counters"]
         print(f"full plan    {ms(rec['steps'][0]['plan_time_s'])}, refined from the horizon "
@@ -97,9 +112,71 @@ def _cmd_run(args):
     checks = {}
     for st in rec["steps"]:
         checks[st["check"]] = checks.get(st["check"], 0) + 1
-    print(f"exact checks {', '.join(f'{k} {v}' for k, v in sorted(checks.items())) or 'none'}")
-    print(f"wrote        {os.path.join(out, 'run.json')}, {fig}")
+    print(f"exact checks {', '.join(f'{k} {v}' for k, v in sorted(checks.items())) or 'none'}"
+          + (f" (recovery: a safe step searched on the exact map when no plan's first "
+             f"step passed)" if "recovery" in checks else ""))
+    print(f"wrote        {os.path.join(out, 'run.json')}" + (f", {fig}" if fig else ""))
     return 0 if result.success else 1
+
+
+def _describe_plant(plant):
+    parts = []
+    if plant.beta != planner_beta():
+        parts.append(f"leg gain {plant.beta:g}")
+    if plant.force_scale != 1.0:
+        parts.append(f"forces x{plant.force_scale:g}")
+    if plant.angle_scale != 1.0:
+        parts.append(f"leg angle x{plant.angle_scale:g}")
+    if plant.apex_noise != (0.0, 0.0):
+        sx, sy = plant.apex_noise
+        parts.append(f"apex noise sigma {sx:g}" + (f"/{sy:g}" if sy != sx else "")
+                     + f" (seed {plant.seed})")
+    parts += [f"push {d:+g} on xd at x >= {x:g}" for x, d in plant.pushes]
+    return ", ".join(parts)
+
+
+def planner_beta():
+    from .exact import BETA
+    return BETA
+
+
+def _writable_folder(path):
+    """Make ``path`` (a folder) or say on one line why it cannot be written,
+    before any work."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise SurrogateHopError(f"output folder {path!r} is under or is a file") from None
+    except OSError as exc:
+        raise SurrogateHopError(f"cannot create output folder {path!r}: "
+                                f"{exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise SurrogateHopError(f"output folder {path!r} is not writable")
+
+
+def _write_text(path, text):
+    with open(path, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    return path
+
+
+def _write_whole(path, write):
+    """``write(tmp)`` to a temporary file beside ``path``, then renamed into
+    place: ``path`` is either its old self or the whole new file. A failed
+    write (a full disk) is a one-line error."""
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp-{os.getpid()}{ext}"     # the extension tells the writer the format
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise SurrogateHopError(f"could not write {path}: {exc.strerror or exc}") from None
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
 
 
 def _cmd_dataset(args):
@@ -186,6 +263,43 @@ def _degree_range(text):
     return degrees
 
 
+def _number(lo, hi):
+    """An argparse type: a finite float in [lo, hi]."""
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise argparse.ArgumentTypeError(f"must lie in [{lo:g}, {hi:g}], got {text!r}")
+        return v
+    return parse
+
+
+def _whole(lo, hi):
+    """An argparse type: a whole number in [lo, hi]."""
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must lie in [{lo}, {hi}], got {text!r}")
+        return v
+    return parse
+
+
+def _push(text):
+    """``X:DXD`` -> (x, dxd)."""
+    try:
+        x, d = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a push is X:DXD, e.g. 8:-0.3; got {text!r}") from None
+    if not (math.isfinite(x) and x >= 0 and math.isfinite(d) and abs(d) <= 1.0):
+        raise argparse.ArgumentTypeError(f"a push needs X >= 0 and |DXD| <= 1, got {text!r}")
+    return x, d
+
+
 def _extra_steps(text):
     """``run``'s check, before any work (the kernels' warm-up can take 30 s)."""
     from .planner.receding import check_extra_steps
@@ -235,6 +349,32 @@ def build_parser():
                    help="leg length in metres, for the real-time budget (default 1)")
     p.add_argument("--out", help="output folder (default ./runs/<terrain>-<seed>)")
     p.add_argument("--json", action="store_true", help="print the run record as JSON instead of the summary")
+    p.add_argument("--no-figure", action="store_true", help="write run.json only, no run.png")
+    p.add_argument("--max-steps", type=_whole(1, 100_000), metavar="K",
+                   help="stop a run that has not arrived after K steps (default 2 D / D_min + 10)")
+    g = p.add_argument_group(
+        "plant", "a hopper that is not the planner's model (default: the nominal exact "
+                 "map); the planner and its exact check keep the nominal model")
+    g.add_argument("--noise", type=_number(0.0, 0.5), default=0.0, metavar="SIGMA",
+                   help="Gaussian noise of this sigma on the apex xd and y after every step")
+    g.add_argument("--noise-seed", type=_whole(0, 2 ** 63 - 1), default=0, metavar="K",
+                   help="seed of the noise (default 0): a run is reproducible from it")
+    g.add_argument("--plant-beta", type=_number(1.0, 400.0), default=40.0, metavar="B",
+                   help="the plant's leg gain (default 40, the model's)")
+    g.add_argument("--force-scale", type=_number(0.5, 1.5), default=1.0, metavar="S",
+                   help="the executed Pb and Pt are the commanded ones times S")
+    g.add_argument("--angle-scale", type=_number(0.5, 1.5), default=1.0, metavar="S",
+                   help="the executed leg angle is the commanded one times S")
+    g.add_argument("--push", type=_push, action="append", default=[], metavar="X:DXD",
+                   help="at the first apex at or past X, xd changes by DXD (repeatable)")
+    g = p.add_argument_group("robustness of the plans")
+    g.add_argument("--foothold-backoff", type=_number(0.0, 0.5), default=0.05, metavar="M",
+                   help="planned footholds keep M inside their safe intervals (default 0.05)")
+    g.add_argument("--theta-backoff", type=_number(0.0, 10.0), default=0.0, metavar="DEG",
+                   help="planned leg angles keep DEG degrees inside their bounds (default 0)")
+    g.add_argument("--no-recovery", action="store_true",
+                   help="stop when no plan passes the exact check, instead of taking a safe "
+                        "step searched on the exact map")
     _add_common(p)
     p.set_defaults(func=_cmd_run)
 

@@ -9,12 +9,18 @@
 - ``regions.py``   the multi-start over safe-region sequences;
 - ``horizon.py``   one replan: every N, every start, cheapest wins;
 - ``check.py``     the exact-map check (and repair) of the step to execute;
+- ``recovery.py``  a safe step on the exact map when no plan passes the check;
+- ``plant.py``     what executes the checked step (the model, or a perturbed hopper);
+- ``options.py``   the planner's settings a user tunes (back-offs, recovery);
 - ``model.py``     the step models: surrogate and exact map;
 - ``receding.py``  the loop over apexes and the run record;
 - ``baseline.py``  the full-horizon baseline (one NLP over the whole terrain).
 """
 from .baseline import run_baseline
 from .nlp import Limits
+from .options import PlannerOptions
+from .plant import Plant
 from .receding import RunResult, make_model, run, warm_up
 
-__all__ = ["Limits", "RunResult", "make_model", "run", "run_baseline", "warm_up"]
+__all__ = ["Limits", "Plant", "PlannerOptions", "RunResult", "make_model", "run",
+           "run_baseline", "warm_up"]

@@ -1,11 +1,14 @@
 """The exact-map check of a planned step, and its repair.
 
-Before a step is executed its controls are run on the exact map over the
-real blocks. The step passes when the exact map succeeds, the foothold is
-safe (on a block top, outside the edge margins), and the next apex is the
-planned one to within CHECK_TOLERANCE. A step that fails only the last test
-is repaired by Newton corrections of its controls on the exact map toward
-the planned apex; a step whose foothold is unsafe is never executed.
+Before a step is executed its controls are run on the nominal exact map
+over the real blocks. The step passes when the exact map succeeds, the
+foot lands on a block top at least FOOT_CLEARANCE from its ends (the
+physical safety rule; the planner itself keeps its footholds outside the
+wider edge margins of the terrain cost, and farther in by its back-off),
+and the next apex is the planned one to within CHECK_TOLERANCE. A step
+that fails only the last test is repaired by Newton corrections of its
+controls on the exact map toward the planned apex; a step whose foothold
+is unsafe is never executed.
 """
 import numpy as np
 
@@ -14,7 +17,8 @@ from ..exact import stepmap as _sm
 
 CHECK_TOLERANCE = 1e-2     # next apex may differ from the plan by this (inf-norm)
 FINAL_TOLERANCE = 1e-3     # ... and on the final step, speed and height by this
-FOOTHOLD_TOLERANCE = 1e-3  # a foothold this close to a safe interval is safe
+FOOTHOLD_TOLERANCE = 1e-3  # a foothold this close to a safe interval lies in it
+FOOT_CLEARANCE = 0.02      # a safe foot lands this far inside its block top (half a foot)
 NEWTON_ITERATIONS = 4
 NEWTON_TOL = 1e-9
 FD_STEP = 1e-7
@@ -26,7 +30,28 @@ EXECUTABLE = ("ok", "repaired", "repaired_foothold", "deviates")  # checks a ste
 FOOTHOLD_INSET = 0.01      # a repaired foothold lands this far inside its safe interval
 
 
+def edge_distance(terr, x_c):
+    """How far ``x_c`` lies inside the block top it is on: the distance to
+    the nearer end of that block; negative (or NaN) off every block."""
+    b = terr.blocks
+    if not np.isfinite(x_c):
+        return np.nan
+    j = int(np.searchsorted(b[:, 0], x_c, side="right")) - 1
+    if j < 0:
+        return float(x_c - b[0, 0])
+    return float(min(x_c - b[j, 0], b[j, 1] - x_c))
+
+
 def foothold_is_safe(terr, x_c):
+    """The check's physical rule: the foot on a block top, FOOT_CLEARANCE
+    or more from its ends."""
+    d = edge_distance(terr, x_c)
+    return bool(np.isfinite(d) and d >= FOOT_CLEARANCE)
+
+
+def in_safe_interval(terr, x_c):
+    """Whether ``x_c`` lies in a safe interval of the terrain cost (outside
+    the edge margins), to within FOOTHOLD_TOLERANCE."""
     safe = terr.safe_intervals()
     if not np.isfinite(x_c) or safe.shape[0] == 0:
         return False

@@ -18,6 +18,7 @@ import numpy as np
 
 from . import regions
 from .nlp import FINAL, NV, RECEDING, HorizonNLP, X, XC, XD, Y
+from .options import PlannerOptions, shrink_boxes
 from .sqp import STALL_ITERATIONS, SQPSolver
 
 FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
@@ -241,10 +242,16 @@ class HorizonPlanner:
         Receding plans of up to this many steps more than MODEL.md's
         floor(d / D_min) are solved too (see :meth:`problems`); 0, the
         default, keeps to MODEL.md.
+    options : PlannerOptions, optional
+        Its back-offs tighten what the plans are held to: the leg-angle
+        bounds (``self.limits`` are the tightened ones) and every foothold's
+        box.
     """
 
-    def __init__(self, model, limits, horizon, extra_steps=0):
-        self.model, self.limits, self.horizon = model, limits, float(horizon)
+    def __init__(self, model, limits, horizon, extra_steps=0, options=None):
+        self.options = PlannerOptions() if options is None else options
+        self.model, self.horizon = model, float(horizon)
+        self.limits = self.options.planning_limits(limits)
         self.extra_steps = int(extra_steps)
         self._solvers = {}
         self.previous = None  # the candidate executed last time
@@ -252,7 +259,8 @@ class HorizonPlanner:
     def solver(self, N, terminal):
         key = (N, terminal)
         if key not in self._solvers:
-            nlp = HorizonNLP(N, self.model, self.limits, terminal)
+            nlp = HorizonNLP(N, self.model, self.limits, terminal,
+                             self.options.touchdown_speed_min)
             max_iter, abandon, stall = BUDGET_FIRST   # reset before every solve
             settings = dict(QP_SETTINGS, **QP_ADMM_LIMITS)
             self._solvers[key] = (nlp, SQPSolver(nlp, max_iter=max_iter, tol_opt=SQP_TOL_OPT,
@@ -367,7 +375,7 @@ class HorizonPlanner:
         z0 = np.asarray(z0, dtype=float)
         terminal, target, Ns = self.problems(z0, view, length, goal)
         plan = Plan(candidates=[])
-        self._solve_all(plan, z0, view, terminal, target, Ns, goal)
+        self._solve_all(plan, z0, view, terminal, target, Ns, goal, length)
         if not plan.candidates and terminal == FINAL and z0[0] + self.horizon < length:
             # The early final window (FINAL_EARLY) is a policy too: where no
             # final plan fits from here, plan the preview instead, until it
@@ -377,7 +385,7 @@ class HorizonPlanner:
             # it fell back on cost 0.2 more energy than the surrogate
             # planner's receding plan from x = 17.000 (MCOT +11 %).
             terminal, target, Ns = self.problems(z0, view, length, goal, final_early=False)
-            self._solve_all(plan, z0, view, terminal, target, Ns, goal)
+            self._solve_all(plan, z0, view, terminal, target, Ns, goal, length)
             plan.final_deferred = True
         if not plan.candidates:
             # The apex band is a policy, not physics: when no plan keeps to
@@ -386,7 +394,7 @@ class HorizonPlanner:
             # feasibility now with fast, low apexes that strand the hopper a
             # few steps later.)
             relaxed = dict(target, **self._band(goal, RELAXED_BAND_SCALE))
-            self._solve_all(plan, z0, view, terminal, relaxed, Ns, goal)
+            self._solve_all(plan, z0, view, terminal, relaxed, Ns, goal, length)
             plan.relaxed = bool(plan.candidates)
         plan.candidates.sort(key=lambda c: c.f)
         if not plan.candidates and plan.tried:
@@ -398,9 +406,11 @@ class HorizonPlanner:
         plan.time_s = time.perf_counter() - t0
         return plan
 
-    def _solve_all(self, plan, z0, view, terminal, target, Ns, goal):
+    def _solve_all(self, plan, z0, view, terminal, target, Ns, goal, length):
         """Every start of every N; usable solutions go to plan.candidates."""
-        v_range = (self.model.domain_low[1], self.model.domain_high[1])
+        cut = view.length if view.length < length else np.inf   # the preview's end
+        v_range = (max(self.model.domain_low[1], self.options.touchdown_speed_min),
+                   self.model.domain_high[1])
         final_state = (goal[0], goal[1]) if terminal == FINAL else None
         regs = regions.Regions(view)
         starts = []      # (N, sequence, start point, warm)
@@ -430,7 +440,8 @@ class HorizonPlanner:
             if N not in targeted:
                 nlp.set_target(z0, view, target)
                 targeted.add(N)
-            nlp.set_start(regs.start_bounds(seq, z0[0]))   # (solve clips w_start to them)
+            nlp.set_start(shrink_boxes(regs.start_bounds(seq, z0[0]),  # (solve clips
+                                       self.options.foothold_backoff, cut))  # w_start to them)
             if not warm:
                 solver.reset_hessian()
             solver.max_iter, solver.abandon, solver.stall_iterations = (

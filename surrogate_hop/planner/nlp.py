@@ -373,8 +373,9 @@ class HorizonNLP:
     place (the SQP reads them at every solve).
     """
 
-    def __init__(self, N, model, limits, terminal=RECEDING):
+    def __init__(self, N, model, limits, terminal=RECEDING, touchdown_speed_min=0.0):
         self.N, self.model, self.limits, self.terminal = N, model, limits, terminal
+        self.touchdown_speed_min = float(touchdown_speed_min)   # v_i's floor, if above the domain's
         self.n = NV * N
         self.m_steps = NR * N
         # terminal rows: receding x_N; final (x_N, xd_N, y_N)
@@ -442,7 +443,7 @@ class HorizonNLP:
             self.xl[b + THETA], self.xu[b + THETA] = max(lim.theta[0], lo[2]), min(lim.theta[1], hi[2])
             self.xl[b + PB], self.xu[b + PB] = max(lim.Pb[0], lo[3]), min(lim.Pb[1], hi[3])
             self.xl[b + PT], self.xu[b + PT] = max(lim.Pt[0], lo[4]), min(lim.Pt[1], hi[4])
-            self.xl[b + V], self.xu[b + V] = lo[1], hi[1]
+            self.xl[b + V], self.xu[b + V] = max(lo[1], self.touchdown_speed_min), hi[1]
             if i < self.N - 1:  # the final apex feeds no step: its speed is free
                 self.xl[b + XD], self.xu[b + XD] = lo[0], hi[0]
             else:

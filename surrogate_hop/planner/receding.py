@@ -1,6 +1,7 @@
 """The receding-horizon loop: replan at every apex, check the first step on
 the exact map, execute it on the exact map, repeat until x >= D.
 """
+import dataclasses
 import gc
 import math
 from dataclasses import dataclass, field
@@ -10,13 +11,14 @@ import numpy as np
 from .. import exact
 from ..errors import SurrogateHopError
 from . import check as chk
-from . import regions, sqp
+from . import recovery, regions, sqp
 from .horizon import HorizonPlanner
 from .model import ExactModel, SurrogateModel
 from .nlp import Limits
+from .options import PlannerOptions
+from .plant import Plant
 
 GRAVITY = 9.81          # m/s^2, for the real-time budget of a hopper of given leg length
-MAX_STEPS = 80          # a run that has not arrived by then has failed
 MAX_EXTRA_STEPS = 2     # the first doubles the replan time; a second gained nothing on seeds 0-9
 START = {"x": 0.0, "xd": 1.1, "y": 1.2}   # paper's start apex (y above the first block)
 
@@ -35,6 +37,10 @@ class RunResult:
     leg_length: float
     counters: dict = field(default_factory=dict)
     extra_steps: int = 0
+    plant: Plant = field(default_factory=Plant)
+    options: PlannerOptions = field(default_factory=PlannerOptions)
+    status_detail: str = None    # what stopped a failed run (the check's or the plant's status)
+    failed_step: dict = None     # the step on which the plant fell, if it did
 
     @property
     def distance(self):
@@ -58,20 +64,25 @@ class RunResult:
         """The time each replan had (apex to touchdown, for a leg of
         ``leg_length`` metres) against the time it took."""
         unit = math.sqrt(self.leg_length / GRAVITY)
-        budgets = np.array([s["touchdown_time"] * unit for s in self.steps])
+        budgets = np.array([(s["touchdown_time"] or 0.0) * unit for s in self.steps])
         times = np.array([s["plan_time_s"] or 0.0 for s in self.steps])
         return {"leg_length_m": self.leg_length, "time_unit_s": unit,
                 "budget_s": _stats(budgets), "missed": int(np.sum(times > budgets))}
 
     def to_dict(self):
+        """The run record (API.md): strict JSON, None where a number is
+        undefined (the MCOT of a run with no step)."""
         t = self.plan_times()
         return {
             "success": bool(self.success), "status": self.status,
+            "status_detail": self.status_detail,
             "planner": self.planner, "horizon": self.horizon, "extra_steps": self.extra_steps,
             "baseline": self.baseline,
+            "plant": self.plant.to_dict(), "options": self.options.to_dict(),
             "terrain": {"blocks": self.terrain.blocks.tolist(), "length": self.terrain.length},
-            "start": dict(self.start), "steps": self.steps,
-            "distance": self.distance, "energy": self.energy, "mcot": self.mcot,
+            "start": dict(self.start), "steps": self.steps, "failed_step": self.failed_step,
+            "distance": self.distance, "energy": self.energy,
+            "mcot": _none_if_nan(self.mcot),
             "plan_time_s": _stats(t), "realtime": self.realtime(),
             "counters": dict(self.counters),
         }
@@ -89,9 +100,12 @@ def new_counters():
     """A run's work counters, all zero: SQP solves (starts), SQP and OSQP
     (ADMM) iterations, QPs that reached OSQP, exact checks that needed a
     repair, steps taken from a candidate other than the cheapest, replans
-    with no feasible plan, and exact-map steps spent planning and checking."""
+    with no feasible plan, recovery steps (``planner/recovery.py``), steps
+    executed although their next apex was not viable (no viable one), and
+    exact-map steps spent planning, checking and recovering."""
     return {"solves": 0, "sqp_iterations": 0, "admm_iterations": 0, "osqp_solves": 0,
-            "repairs": 0, "fallbacks": 0, "infeasible_plans": 0,
+            "repairs": 0, "fallbacks": 0, "infeasible_plans": 0, "recoveries": 0,
+            "fragile_steps": 0,
             "exact_evaluations_planning": 0, "exact_evaluations_check": 0}
 
 
@@ -143,19 +157,42 @@ def warm_up(model, limits=None):
     gc.freeze()
 
 
-def step_record(z0, res, plan_time, check, planner_N):
+def _floats(a):
+    """A list of floats for JSON, None for NaN."""
+    return [float(v) if math.isfinite(v) else None for v in a]
+
+
+def step_record(z0, res, plan_time, check, planner_N, done=None, next_apex=None,
+                disturbance=(0.0, 0.0), executor=None, edge_distance=None):
+    """One executed step for the run record.
+
+    ``res`` is the checked step (nominal exact map); ``done`` what the plant
+    did with its controls (``res`` itself for the nominal plant), and
+    ``next_apex`` the apex measured after it (the plant's, plus noise and
+    pushes). The foothold, energy and next apex are the plant's."""
+    done = res if done is None else done
+    next_apex = done.next_apex if next_apex is None else next_apex
+    executed = res.control if executor is None else executor.executed_control(res.control)
     return {
-        "apex": [float(v) for v in z0],
-        "control": [float(v) for v in res.control],
-        "foothold": [float(v) for v in res.foothold],
-        "energy": float(res.energy),
-        "energy_parts": [float(v) for v in res.energy_parts],
-        "next_apex": [float(v) for v in res.next_apex],
+        "apex": _floats(z0),
+        "control": _floats(res.control),
+        "executed_control": _floats(executed),
+        "foothold": _floats(done.foothold),
+        "edge_distance": _none_if_nan(edge_distance),
+        "energy": _none_if_nan(done.energy),
+        "energy_parts": _floats(done.energy_parts),
+        "next_apex": _floats(next_apex),
+        "disturbance": _floats(disturbance),
         "plan_steps": int(planner_N),
         "plan_time_s": None if plan_time is None else float(plan_time),
         "check": check,
-        "touchdown_time": float(res.t_touchdown),
+        "plant_status": done.status_name,
+        "touchdown_time": _none_if_nan(res.t_touchdown),
     }
+
+
+def _none_if_nan(v):
+    return float(v) if v is not None and math.isfinite(v) else None
 
 
 def check_extra_steps(k):
@@ -185,8 +222,8 @@ def check_options(horizon=4.0, leg_length=1.0, extra_steps=0, limits=None):
 
 
 def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
-        limits=None, leg_length=1.0, beta=exact.BETA, max_steps=MAX_STEPS, progress=None,
-        extra_steps=0):
+        limits=None, leg_length=1.0, beta=exact.BETA, max_steps=None, progress=None,
+        extra_steps=0, plant=None, options=None):
     """Traverse ``terr`` with the receding-horizon planner.
 
     Parameters
@@ -194,7 +231,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     terr : Terrain
     planner : {"surrogate", "exact"} or a step model
         The step model inside the NLP (a name, or a model object of
-        ``planner/model.py``); the plant is always the exact map.
+        ``planner/model.py``).
     horizon : float
         Preview distance d.
     surrogate : Surrogate or path, optional
@@ -204,19 +241,34 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         the run must end with the same xd and y.
     leg_length : float
         Leg length in metres, for the real-time budget only.
+    beta : float
+        The leg gain of the planner's exact map and of its check.
+    max_steps : int, optional
+        Overrides ``options.max_steps``.
     progress : callable, optional
         Called with (x, length) after every step.
     extra_steps : int
-        Receding plans of up to this many more steps than MODEL.md's
-        floor(d / D_min) are solved too (``HorizonPlanner.problems``):
-        at a preview of 4, K = 1 gives cheaper gaits (mean MCOT -2.2 % on
-        450 terrains) at about twice the replan time; 0 keeps to MODEL.md.
+        Receding plans of up to this many more steps than the preview's
+        floor(d / D_min) are solved too (``HorizonPlanner.problems``).
+    plant : Plant, optional
+        What executes each checked step; default the nominal exact map.
+    options : PlannerOptions, optional
+        Back-offs, recovery and the step cap.
 
     Returns
     -------
     RunResult
     """
     limits = limits or Limits()
+    plant = Plant() if plant is None else plant
+    options = PlannerOptions() if options is None else options
+    if not isinstance(plant, Plant):
+        raise SurrogateHopError(f"plant must be a planner.Plant, got {type(plant).__name__}")
+    if not isinstance(options, PlannerOptions):
+        raise SurrogateHopError(f"options must be a planner.PlannerOptions, "
+                                f"got {type(options).__name__}")
+    if max_steps is not None:
+        options = dataclasses.replace(options, max_steps=max_steps)
     horizon, leg_length, extra_steps = check_options(horizon, leg_length, extra_steps, limits)
     model = planner if hasattr(planner, "evaluate_into") else make_model(planner, surrogate, beta)
     planner = getattr(model, "name", planner)
@@ -224,11 +276,14 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     ground = float(terr.blocks[0, 2])
     goal = (start["xd"], start["y"] + ground, start["y"])  # speed, height, height above ground
     z = np.array([start["x"], start["xd"], start["y"] + ground])
-    hp = HorizonPlanner(model, limits, horizon, extra_steps=extra_steps)
+    hp = HorizonPlanner(model, limits, horizon, extra_steps=extra_steps, options=options)
     hp.prepare()    # every N's QP set up before the first apex
-    steps, status = [], "max_steps"
+    executor = plant.start()
+    margin = options.viability_margin
+    robust = margin != (0.0, 0.0)
+    steps, status, detail, failed = [], "max_steps", None, None
     counters = new_counters()
-    for _ in range(max_steps):
+    for _ in range(options.step_cap(terr.length, limits)):
         if z[0] >= terr.length:
             status = "ok"
             break
@@ -240,38 +295,92 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         counters["sqp_iterations"] += plan.iterations
         counters["admm_iterations"] += plan.qp_iterations
         counters["osqp_solves"] += plan.osqp_solves
-        if not plan.candidates:
-            status = "no_plan"
-            break
-        executed = None
+        refusal = "no_plan" if not plan.candidates else None
+        executed = fragile = None
         for rank, cand in enumerate(plan.candidates):
             u, feet, apexes = hp.unpack(cand, z)
             final = cand.terminal == "final" and cand.N == 1
             res, check, evals = chk.check_step(z, u[0], apexes[1], terr, limits, beta, final,
                                                foothold=feet[0])
             counters["exact_evaluations_check"] += evals
-            if check in chk.EXECUTABLE:
+            if check not in chk.EXECUTABLE:
+                refusal = check
+            elif robust and not recovery.viable(res.next_apex, terr, limits, margin):
+                fragile = fragile or (cand, res, check, rank)
+            else:
                 executed = (cand, res, check, rank)
                 break
-        if executed is None:
-            status = check
+        rec = None
+        if executed is None and options.recovery and (fragile is None or robust):
+            rec = _recover(hp, z, terr, limits, beta, goal, margin if fragile else None)
+        if rec is not None and fragile is not None:
+            refusal = "not_viable"
+        if executed is None and rec is None and fragile is not None:
+            executed = fragile        # no viable step at all: the plan's is the best left
+            counters["fragile_steps"] += 1
+        if executed is not None:
+            cand, res, check, rank = executed
+            counters["repairs"] += check != "ok"
+            counters["fallbacks"] += rank > 0
+            counters["infeasible_plans"] += plan.fallback
+            hp.previous = cand
+            plan_steps = cand.N
+        else:
+            if rec is None:
+                status, detail = ("no_safe_step" if options.recovery else refusal), refusal
+                break
+            counters["recoveries"] += 1
+            counters["exact_evaluations_check"] += rec.tried
+            hp.previous = None     # nothing to shift: the recovery step was no plan's
+            res, check, plan_steps = rec.result, "recovery", 0
+        if plant.nominal:
+            done, z_next, disturbance = res, res.next_apex.copy(), np.zeros(2)
+        else:
+            done, z_next, disturbance = executor.execute(z, res.control, terr)
+        record = step_record(z, res, plan.time_s, check, plan_steps, done, z_next,
+                             disturbance, executor, chk.edge_distance(terr, done.foothold[0]))
+        record["plan_feasible"] = not plan.fallback and executed is not None
+        if check == "recovery":
+            record["recovery_before"] = refusal
+        if not done.success:
+            # the plant fell: what it did is recorded, but it is no step taken
+            status, detail, failed = "fell", done.status_name, record
             break
-        cand, res, check, rank = executed
-        counters["repairs"] += check != "ok"
-        counters["fallbacks"] += rank > 0
-        counters["infeasible_plans"] += plan.fallback
-        hp.previous = cand
-        steps.append(step_record(z, res, plan.time_s, check, cand.N))
-        steps[-1]["plan_feasible"] = not plan.fallback
-        z = res.next_apex.copy()
+        steps.append(record)
+        z = z_next
         if progress is not None:
             progress(z[0], terr.length)
-    success = (status == "ok" and bool(steps)
-               and abs(z[1] - goal[0]) <= chk.FINAL_TOLERANCE
-               and abs(z[2] - goal[1]) <= chk.FINAL_TOLERANCE)
+    # The last step's check held it to the goal speed and height on the
+    # nominal map. The nominal plant must meet them too; a perturbed one
+    # cannot be asked to (its noise comes after the last step): it succeeds
+    # by arriving, and its final apex error is recorded.
+    success = status == "ok" and bool(steps)
+    if success and plant.nominal:
+        success = (abs(z[1] - goal[0]) <= chk.FINAL_TOLERANCE
+                   and abs(z[2] - goal[1]) <= chk.FINAL_TOLERANCE)
     if status == "ok" and not success:
         status = "final_conditions_missed"
+    counters["final_error"] = [float(z[1] - goal[0]), float(z[2] - goal[1])] \
+        if status in ("ok", "final_conditions_missed") else None
     return RunResult(success=success, status=status, planner=planner, horizon=float(horizon),
                      baseline=False, terrain=terr, start=start, steps=steps,
                      leg_length=float(leg_length), counters=counters,
-                     extra_steps=extra_steps)
+                     extra_steps=extra_steps, plant=plant, options=options,
+                     status_detail=detail, failed_step=failed)
+
+
+def _recover(hp, z, terr, limits, beta, goal, margin=None):
+    """:func:`recovery.search` from ``z``, its candidates' next apexes
+    judged by whether ``hp`` finds a plan from them (and, with ``margin``,
+    whether they are viable under that disturbance: then None if none
+    is)."""
+    def plannable(apex):
+        if apex[0] >= terr.length:
+            return True
+        view = terr.crop(apex[0], apex[0] + hp.horizon)
+        keep, hp.previous = hp.previous, None
+        try:
+            return bool(hp.plan(apex, view, terr.length, goal).candidates)
+        finally:
+            hp.previous = keep
+    return recovery.search(z, terr, limits, goal, beta, plannable, margin)

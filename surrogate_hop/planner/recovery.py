@@ -1,0 +1,127 @@
+"""Recovery: a safe step when no plan's first step passes the exact check.
+
+A plant that is not the model can leave the hopper at an apex from which
+the planner finds no plan within its bands, or only plans whose first
+step the check refuses. Rather than stop there, the loop takes one step
+chosen on the nominal exact map itself (so it is checked by construction)
+and replans from where it lands:
+
+1. every control on a grid over the leg-angle and force bounds is run on
+   the exact map over the real blocks;
+2. a step is a candidate if it succeeds, its foot lands FOOT_CLEARANCE
+   or more inside a block top, and it moves forward;
+3. candidates are ranked by how deep inside the block the foot lands
+   (up to DEPTH_ENOUGH) and how near the next apex is to the start's
+   gait (speed, and height above the block it left);
+4. the first of the best LOOKAHEAD from whose next apex the planner finds
+   a plan is taken, else the best; with no candidate, there is no safe
+   step.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import exact
+from ..exact import stepmap as _sm
+from . import check as chk
+
+THETA_POINTS = 11                        # leg angles tried, evenly over the bounds
+FORCE_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)  # Pb and Pt tried, as fractions of their bounds
+DEPTH_ENOUGH = 0.3     # a foot this far inside its block is as good as any deeper
+GAIT_SCALE = 0.2       # a speed or height this far off the start's costs as much as DEPTH_ENOUGH
+LOOKAHEAD = 4          # best candidates tried for a plan from their next apex
+VIABLE_THETAS = 13     # leg angles tried for a foothold from a disturbed apex
+
+
+@dataclass
+class Recovery:
+    """A recovery step: its exact result and how it was chosen."""
+    result: object          # exact.StepResult on the nominal map
+    plannable: bool         # the planner found a plan from its next apex
+    tried: int              # exact steps run in the search
+
+
+def _grid(limits):
+    th = np.linspace(limits.theta[0], limits.theta[1], THETA_POINTS)
+    pb = [limits.Pb[0] + f * (limits.Pb[1] - limits.Pb[0]) for f in FORCE_LEVELS]
+    pt = [limits.Pt[0] + f * (limits.Pt[1] - limits.Pt[0]) for f in FORCE_LEVELS]
+    return [(a, b, c) for a in th for b in pb for c in pt]
+
+
+def search(z, terr, limits, goal, beta=exact.BETA, plannable=None, margin=None):
+    """The recovery step from apex ``z``, or None where no safe step exists.
+
+    Parameters
+    ----------
+    z : ndarray, shape (3,)
+        The apex (x, xd, y).
+    terr : Terrain
+        The real blocks.
+    limits : nlp.Limits
+        The control bounds (the physical ones, not the planner's backed-off).
+    goal : tuple
+        (xd, y, y above the ground) of the start apex: the gait to return to.
+    plannable : callable, optional
+        ``plannable(apex) -> bool``: whether the planner finds a plan from
+        an apex; without it the ranking alone decides.
+    margin : (float, float), optional
+        Keep only steps whose next apex is :func:`viable` under this
+        disturbance.
+
+    Returns
+    -------
+    Recovery or None
+    """
+    ranked = []
+    tried = 0
+    for u in _grid(limits):
+        res = exact.step(z, np.array(u), terr, beta)
+        tried += 1
+        if not res.success or res.next_apex[0] <= z[0]:
+            continue
+        depth = chk.edge_distance(terr, res.foothold[0])
+        if not depth >= chk.FOOT_CLEARANCE:
+            continue
+        off_gait = (abs(res.next_apex[1] - goal[0])
+                    + abs(res.next_apex[2] - res.foothold[1] - goal[2])) / GAIT_SCALE
+        score = min(depth, DEPTH_ENOUGH) / DEPTH_ENOUGH - off_gait
+        ranked.append((score, res))
+    ranked.sort(key=lambda item: -item[0])
+    if margin is not None:
+        ranked = [item for item in ranked if viable(item[1].next_apex, terr, limits, margin)]
+    if not ranked:
+        return None
+    if plannable is not None:
+        for _, res in ranked[:LOOKAHEAD]:
+            if plannable(res.next_apex):
+                return Recovery(res, True, tried)
+    return Recovery(ranked[0][1], False, tried)
+
+
+def viable(z, terr, limits, margin):
+    """Whether a foot can still land safely from apex ``z`` disturbed by up
+    to ``margin`` = (dxd, dy): from each corner of that box some leg angle
+    within the bounds puts the foot down FOOT_CLEARANCE or more inside a
+    block top (the descent is closed form: no integration). An apex at or
+    past the end of the terrain is viable.
+
+    The plan of a replan lands its first step where the next replan can
+    still choose; a plan whose next apex is not viable sits where a small
+    error leaves no safe foothold at all (a low apex before a stair up, a
+    fast one near a block's end)."""
+    if z[0] >= terr.length:
+        return True
+    blocks = terr.blocks
+    thetas = np.linspace(limits.theta[0], limits.theta[1], VIABLE_THETAS)
+    for dxd in (-margin[0], margin[0]):
+        for dy in (-margin[1], margin[1]):
+            x, xd, y = z[0], z[1] + dxd, z[2] + dy
+            if not xd > 0:
+                return False
+            for th in thetas:
+                status, x_c, _ = _sm.touchdown_on_blocks(x, xd, y, th, blocks)
+                if status == exact.OK and chk.edge_distance(terr, x_c) >= chk.FOOT_CLEARANCE:
+                    break
+            else:
+                return False
+    return True

@@ -129,6 +129,7 @@ def main():
             rows.setdefault(r["label"], []).append(r)
     for label, rs in rows.items():
         ok = [r for r in rs if r["success"]]
+        # MCOT is energy over distance: mean over the runs that arrived
         stops = Counter(f"{r['status']}" + (f" ({r['detail']})" if r["detail"] else "")
                         for r in rs if not r["success"])
         print(f"| {label} | {len(ok)} / {len(rs)} | {sum(r['recoveries'] > 0 for r in rs)} | "

@@ -32,9 +32,11 @@ def _cmd_run(args):
     plant = planner.Plant(beta=args.plant_beta, force_scale=args.force_scale,
                           angle_scale=args.angle_scale, apex_noise=args.noise,
                           pushes=tuple(args.push), seed=args.noise_seed)
-    options = planner.PlannerOptions(foothold_backoff=args.foothold_backoff,
-                                     theta_backoff=math.radians(args.theta_backoff),
-                                     recovery=not args.no_recovery, max_steps=args.max_steps)
+    given = {"foothold_backoff": args.foothold_backoff, "max_steps": args.max_steps,
+             "theta_backoff": None if args.theta_backoff is None
+             else math.radians(args.theta_backoff)}
+    options = planner.PlannerOptions(recovery=not args.no_recovery,
+                                     **{k: v for k, v in given.items() if v is not None})
     if args.baseline and not plant.nominal:
         raise SurrogateHopError("--baseline executes on the nominal plant: drop the plant "
                                 "options (--noise, --plant-beta, --force-scale, "
@@ -276,6 +278,19 @@ def _number(lo, hi):
     return parse
 
 
+def _pair(lo, hi):
+    """An argparse type: ``A`` or ``A,B``, finite floats in [lo, hi], as a pair."""
+    one = _number(lo, hi)
+
+    def parse(text):
+        parts = text.split(",")
+        if len(parts) > 2:
+            raise argparse.ArgumentTypeError(f"expected A or A,B; got {text!r}")
+        values = [one(p) for p in parts]
+        return (values[0], values[-1])
+    return parse
+
+
 def _whole(lo, hi):
     """An argparse type: a whole number in [lo, hi]."""
     def parse(text):
@@ -368,9 +383,11 @@ def build_parser():
     g.add_argument("--push", type=_push, action="append", default=[], metavar="X:DXD",
                    help="at the first apex at or past X, xd changes by DXD (repeatable)")
     g = p.add_argument_group("robustness of the plans")
-    g.add_argument("--foothold-backoff", type=_number(0.0, 0.5), default=0.05, metavar="M",
-                   help="planned footholds keep M inside their safe intervals (default 0.05)")
-    g.add_argument("--theta-backoff", type=_number(0.0, 10.0), default=0.0, metavar="DEG",
+    g.add_argument("--foothold-backoff", type=_pair(0.0, 0.5), metavar="FIRST[,LATER]",
+                   help="planned footholds keep this far inside their safe intervals: the "
+                        "first one, and the later ones, which grow further with the apex error "
+                        "the planner measures (default 0,0.05)")
+    g.add_argument("--theta-backoff", type=_number(0.0, 10.0), metavar="DEG",
                    help="planned leg angles keep DEG degrees inside their bounds (default 0)")
     g.add_argument("--no-recovery", action="store_true",
                    help="stop when no plan passes the exact check, instead of taking a safe "

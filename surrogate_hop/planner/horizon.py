@@ -18,7 +18,8 @@ import numpy as np
 
 from . import regions
 from .nlp import FINAL, NV, RECEDING, HorizonNLP, X, XC, XD, Y
-from .options import PlannerOptions, shrink_boxes
+from .options import PlannerOptions
+from .tightening import shrink_boxes
 from .sqp import STALL_ITERATIONS, SQPSolver
 
 FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
@@ -165,7 +166,7 @@ TERMINAL_HEIGHT_BAND = 0.0
 TERMINAL_SPEED_BAND = (0.0, 0.1)
 RELAXED_BAND_SCALE = 2.0   # the bands' widening when no plan fits them
 FALLBACK_CANDIDATES = 3  # near-miss plans whose first step may be tried when none is feasible
-ARRIVAL_MARGIN = 0.02  # final plans end this far past D (> check tolerance 1e-2)
+ARRIVAL_MARGIN = 0.02  # the baseline's plans end this far past D (> check tolerance 1e-2)
 # The last foothold of a final plan lies between D - 1.53 (a plan's last
 # apex is at most that far past its foothold, regions.LAST_FOOT_TO_APEX) and
 # D - 0.1 (the edge margin): with the preview ending 1 m short of D, half a
@@ -335,7 +336,8 @@ class HorizonPlanner:
         hi = max(lo, int(np.floor((remaining + 0.5 * d_min) / d_min)))
         # aim past D by more than the exact check's tolerance, so that a step
         # that passes the check has really arrived
-        target = dict(self._band(goal), x=length + ARRIVAL_MARGIN, xd=goal[0], y=goal[1])
+        target = dict(self._band(goal), x=length + self.options.arrival_margin,
+                      xd=goal[0], y=goal[1])
         return FINAL, target, list(range(lo, min(hi, lo + 2) + 1))
 
     @staticmethod
@@ -369,13 +371,17 @@ class HorizonPlanner:
             W[-1, XD], W[-1, Y] = target["xd"], target["y"]
         return W.reshape(-1)
 
-    def plan(self, z0, view, length, goal):
-        """Solve every start for every N and return the usable candidates."""
+    def plan(self, z0, view, length, goal, backoff=None):
+        """Solve every start for every N and return the usable candidates.
+
+        ``backoff``: (first, later) foothold back-off for this replan
+        (``planner/tightening.py``); default the options' fixed one."""
         t0 = time.perf_counter()
         z0 = np.asarray(z0, dtype=float)
+        backoff = self.options.foothold_backoff if backoff is None else backoff
         terminal, target, Ns = self.problems(z0, view, length, goal)
         plan = Plan(candidates=[])
-        self._solve_all(plan, z0, view, terminal, target, Ns, goal, length)
+        self._solve_all(plan, z0, view, terminal, target, Ns, goal, length, backoff)
         if not plan.candidates and terminal == FINAL and z0[0] + self.horizon < length:
             # The early final window (FINAL_EARLY) is a policy too: where no
             # final plan fits from here, plan the preview instead, until it
@@ -385,7 +391,7 @@ class HorizonPlanner:
             # it fell back on cost 0.2 more energy than the surrogate
             # planner's receding plan from x = 17.000 (MCOT +11 %).
             terminal, target, Ns = self.problems(z0, view, length, goal, final_early=False)
-            self._solve_all(plan, z0, view, terminal, target, Ns, goal, length)
+            self._solve_all(plan, z0, view, terminal, target, Ns, goal, length, backoff)
             plan.final_deferred = True
         if not plan.candidates:
             # The apex band is a policy, not physics: when no plan keeps to
@@ -394,7 +400,7 @@ class HorizonPlanner:
             # feasibility now with fast, low apexes that strand the hopper a
             # few steps later.)
             relaxed = dict(target, **self._band(goal, RELAXED_BAND_SCALE))
-            self._solve_all(plan, z0, view, terminal, relaxed, Ns, goal, length)
+            self._solve_all(plan, z0, view, terminal, relaxed, Ns, goal, length, backoff)
             plan.relaxed = bool(plan.candidates)
         plan.candidates.sort(key=lambda c: c.f)
         if not plan.candidates and plan.tried:
@@ -406,7 +412,7 @@ class HorizonPlanner:
         plan.time_s = time.perf_counter() - t0
         return plan
 
-    def _solve_all(self, plan, z0, view, terminal, target, Ns, goal, length):
+    def _solve_all(self, plan, z0, view, terminal, target, Ns, goal, length, backoff):
         """Every start of every N; usable solutions go to plan.candidates."""
         cut = view.length if view.length < length else np.inf   # the preview's end
         v_range = (max(self.model.domain_low[1], self.options.touchdown_speed_min),
@@ -440,8 +446,8 @@ class HorizonPlanner:
             if N not in targeted:
                 nlp.set_target(z0, view, target)
                 targeted.add(N)
-            nlp.set_start(shrink_boxes(regs.start_bounds(seq, z0[0]),  # (solve clips
-                                       self.options.foothold_backoff, cut))  # w_start to them)
+            nlp.set_start(shrink_boxes(regs.start_bounds(seq, z0[0]),
+                                       backoff, cut))  # (solve clips w_start to them)
             if not warm:
                 solver.reset_hessian()
             solver.max_iter, solver.abandon, solver.stall_iterations = (

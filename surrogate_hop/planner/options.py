@@ -10,7 +10,6 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from ..errors import SurrogateHopError
-from ..terrain import EDGE_MARGIN
 from .nlp import Limits
 
 
@@ -21,24 +20,40 @@ class PlannerOptions:
 
     Parameters
     ----------
-    foothold_backoff : float
+    foothold_backoff : (float, float)
         Planned footholds keep this far inside their safe intervals (which
         already lie ``terrain.EDGE_MARGIN`` inside the block ends), or a
-        quarter of an interval's width from its ends where that is less.
+        quarter of an interval's width from its ends where that is less:
+        the first foothold by the first value, the later ones by the second.
+        The first step starts from the measured apex; the later ones from
+        apexes that a disturbance may move, so they need more room (the
+        tightening grows along the horizon, as in tube MPC).
+    backoff_gain : float
+        The later footholds keep this many metres more per unit of the
+        apex error the planner has measured (its speed and height errors'
+        scales added; ``planner/tightening.py``), up to ``backoff_max``.
+    backoff_max : float
+        The most the later footholds are backed off by.
     theta_backoff : float
         Planned leg angles keep this far (radians) inside the leg-angle
         bounds, so the next replan can still move the foot either way.
     viability_margin : (float, float)
-        The disturbance (xd, y) an executed step's next apex must absorb:
-        from every corner of that box a safe foothold must remain
+        The least disturbance (xd, y) an executed step's next apex must
+        absorb: from every corner of that box a safe foothold must remain
         (``recovery.viable``). Among the plans whose first step passes the
         exact check, the cheapest viable one is executed; where none is
         viable, a viable recovery step is taken instead if one exists.
-        (0, 0) turns the test off.
+    viability_sigmas : float
+        ... and at least this many times the measured apex error scale.
+        With both zero (on the nominal plant the error is zero) the test
+        is off.
     touchdown_speed_min : float
         Planned touchdowns come down at least this fast (v_td), so that an
         apex a little lower than planned, or a leg angle a little off,
         still touches down.
+    arrival_margin : float
+        Final plans end this far past D: more than the check's tolerance,
+        and enough that a plant that steps a little short still arrives.
     recovery : bool
         When no plan's first step passes the exact check, search one step
         on the exact map that lands deep on a reachable block and leaves an
@@ -47,24 +62,28 @@ class PlannerOptions:
         A run that has not arrived after this many steps stops with status
         "max_steps"; None: 2 D / D_min + 10 for a terrain of length D.
     """
-    foothold_backoff: float = 0.05
+    foothold_backoff: tuple = (0.0, 0.05)
+    backoff_gain: float = 3.0
+    backoff_max: float = 0.2
     theta_backoff: float = 0.0
     viability_margin: tuple = (0.0, 0.0)
-    touchdown_speed_min: float = 0.0
+    viability_sigmas: float = 1.0
+    touchdown_speed_min: float = 0.1
+    arrival_margin: float = 0.1
     recovery: bool = True
     max_steps: object = None
 
     def __post_init__(self):
-        _in_range(self.foothold_backoff, "foothold_backoff", 0.0, 0.5)
+        object.__setattr__(self, "foothold_backoff",
+                           _pair(self.foothold_backoff, "foothold_backoff", 0.0, 0.5))
         _in_range(self.theta_backoff, "theta_backoff", 0.0, math.radians(10.0))
-        m = self.viability_margin
-        if not isinstance(m, (tuple, list)) or len(m) != 2:
-            raise SurrogateHopError(f"option viability_margin must be a pair (dxd, dy), "
-                                    f"got {m!r}")
-        _in_range(m[0], "viability_margin dxd", 0.0, 0.5)
-        _in_range(m[1], "viability_margin dy", 0.0, 0.5)
-        object.__setattr__(self, "viability_margin", (float(m[0]), float(m[1])))
+        _in_range(self.backoff_gain, "backoff_gain", 0.0, 100.0)
+        _in_range(self.backoff_max, "backoff_max", 0.0, 0.5)
+        _in_range(self.viability_sigmas, "viability_sigmas", 0.0, 10.0)
+        object.__setattr__(self, "viability_margin",
+                           _pair(self.viability_margin, "viability_margin", 0.0, 0.5))
         _in_range(self.touchdown_speed_min, "touchdown_speed_min", 0.0, 0.5)
+        _in_range(self.arrival_margin, "arrival_margin", 0.011, 0.5)
         if not isinstance(self.recovery, bool):
             raise SurrogateHopError(f"option recovery must be True or False, "
                                     f"got {self.recovery!r}")
@@ -99,15 +118,11 @@ def _in_range(value, name, lo, hi):
                                 f"got {value!r}")
 
 
-def shrink_boxes(bounds, backoff, cut=np.inf):
-    """Foothold boxes (columns 0-1 of ``bounds``) moved inward at both ends
-    by ``backoff``, or by a quarter of a box's width where that is less
-    (a short box keeps its middle half), in place. A box that ends at the
-    preview's ``cut`` (less the edge margin) keeps that end: the cut is no
-    edge of the terrain, and the next replan sees past it."""
-    if backoff <= 0.0:
-        return bounds
-    b = np.minimum(backoff, 0.25 * (bounds[:, 1] - bounds[:, 0]))
-    bounds[:, 0] += b
-    bounds[:, 1] -= np.where(bounds[:, 1] >= cut - EDGE_MARGIN - 1e-9, 0.0, b)
-    return bounds
+def _pair(value, name, lo, hi):
+    """``value`` as a pair of floats in [lo, hi] (one number stands for both)."""
+    pair = tuple(value) if isinstance(value, (tuple, list)) else (value, value)
+    if len(pair) != 2:
+        raise SurrogateHopError(f"option {name} must be a number or a pair, got {value!r}")
+    for v in pair:
+        _in_range(v, name, lo, hi)
+    return float(pair[0]), float(pair[1])

@@ -11,7 +11,7 @@ import numpy as np
 from .. import exact
 from ..errors import SurrogateHopError
 from . import check as chk
-from . import recovery, regions, sqp
+from . import recovery, regions, sqp, tightening
 from .horizon import HorizonPlanner
 from .model import ExactModel, SurrogateModel
 from .nlp import Limits
@@ -279,8 +279,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     hp = HorizonPlanner(model, limits, horizon, extra_steps=extra_steps, options=options)
     hp.prepare()    # every N's QP set up before the first apex
     executor = plant.start()
-    margin = options.viability_margin
-    robust = margin != (0.0, 0.0)
+    errors = tightening.DisturbanceEstimate()
     steps, status, detail, failed = [], "max_steps", None, None
     counters = new_counters()
     for _ in range(options.step_cap(terr.length, limits)):
@@ -289,7 +288,10 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
             break
         view = terr.crop(z[0], z[0] + horizon)
         e0 = model.exact_evaluations
-        plan = hp.plan(z, view, terr.length, goal)
+        sigma = errors.sigma
+        margin = tightening.viability_margin(options, sigma)
+        robust = margin != (0.0, 0.0)
+        plan = hp.plan(z, view, terr.length, goal, tightening.backoffs(options, sigma))
         counters["exact_evaluations_planning"] += model.exact_evaluations - e0
         counters["solves"] += plan.solves
         counters["sqp_iterations"] += plan.iterations
@@ -347,6 +349,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
             status, detail, failed = "fell", done.status_name, record
             break
         steps.append(record)
+        errors.add(res.next_apex, z_next)
         z = z_next
         if progress is not None:
             progress(z[0], terr.length)

@@ -6,13 +6,15 @@ step the check refuses. Rather than stop there, the loop takes one step
 chosen on the nominal exact map itself (so it is checked by construction)
 and replans from where it lands:
 
-1. every control on a grid over the leg-angle and force bounds is run on
-   the exact map over the real blocks;
-2. a step is a candidate if it succeeds, its foot lands FOOT_CLEARANCE
-   or more inside a block top, and it moves forward;
-3. candidates are ranked by how deep inside the block the foot lands
-   (up to DEPTH_ENOUGH) and how near the next apex is to the start's
-   gait (speed, and height above the block it left);
+1. the leg angles whose foot lands FOOT_CLEARANCE or more inside a block
+   top are found on a fine grid (the descent is closed form), and a few
+   of them, the deepest landings first, are run with every force on a
+   grid over the bounds on the exact map over the real blocks;
+2. a step is a candidate if it succeeds, lands safely and moves forward;
+3. candidates whose next apex speed lies in SPEED_RANGE come first; then
+   they are ranked by how deep inside the block the foot lands (up to
+   DEPTH_ENOUGH) and how near the next apex is to the start's gait
+   (speed, and height above the block it left);
 4. the first of the best LOOKAHEAD from whose next apex the planner finds
    a plan is taken, else the best; with no candidate, there is no safe
    step.
@@ -25,12 +27,14 @@ from .. import exact
 from ..exact import stepmap as _sm
 from . import check as chk
 
-THETA_POINTS = 11                        # leg angles tried, evenly over the bounds
+THETA_POINTS = 61      # leg angles whose touchdowns are tried (closed form: cheap)
+THETA_TRIED = 9        # ... of which the deepest-landing ones are integrated
 FORCE_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)  # Pb and Pt tried, as fractions of their bounds
 DEPTH_ENOUGH = 0.3     # a foot this far inside its block is as good as any deeper
 GAIT_SCALE = 0.2       # a speed or height this far off the start's costs as much as DEPTH_ENOUGH
 LOOKAHEAD = 4          # best candidates tried for a plan from their next apex
 VIABLE_THETAS = 13     # leg angles tried for a foothold from a disturbed apex
+SPEED_RANGE = (0.6, 1.8)   # next apex speeds a recovery aims within, where it can
 
 
 @dataclass
@@ -41,11 +45,19 @@ class Recovery:
     tried: int              # exact steps run in the search
 
 
-def _grid(limits):
-    th = np.linspace(limits.theta[0], limits.theta[1], THETA_POINTS)
-    pb = [limits.Pb[0] + f * (limits.Pb[1] - limits.Pb[0]) for f in FORCE_LEVELS]
-    pt = [limits.Pt[0] + f * (limits.Pt[1] - limits.Pt[0]) for f in FORCE_LEVELS]
-    return [(a, b, c) for a in th for b in pb for c in pt]
+def _angles(z, terr, limits):
+    """Leg angles whose foot lands safely from apex ``z``, the deepest
+    landings first, at most THETA_TRIED spread over the safe ones."""
+    found = []
+    for th in np.linspace(limits.theta[0], limits.theta[1], THETA_POINTS):
+        status, x_c, _ = _sm.touchdown_on_blocks(z[0], z[1], z[2], th, terr.blocks)
+        if status == exact.OK:
+            depth = chk.edge_distance(terr, x_c)
+            if depth >= chk.FOOT_CLEARANCE:
+                found.append((min(depth, DEPTH_ENOUGH), th))
+    found.sort(key=lambda item: -item[0])
+    step = max(1, len(found) // THETA_TRIED)
+    return [th for _, th in found[::step][:THETA_TRIED]]
 
 
 def search(z, terr, limits, goal, beta=exact.BETA, plannable=None, margin=None):
@@ -74,28 +86,33 @@ def search(z, terr, limits, goal, beta=exact.BETA, plannable=None, margin=None):
     """
     ranked = []
     tried = 0
-    for u in _grid(limits):
-        res = exact.step(z, np.array(u), terr, beta)
-        tried += 1
-        if not res.success or res.next_apex[0] <= z[0]:
-            continue
-        depth = chk.edge_distance(terr, res.foothold[0])
-        if not depth >= chk.FOOT_CLEARANCE:
-            continue
-        off_gait = (abs(res.next_apex[1] - goal[0])
-                    + abs(res.next_apex[2] - res.foothold[1] - goal[2])) / GAIT_SCALE
-        score = min(depth, DEPTH_ENOUGH) / DEPTH_ENOUGH - off_gait
-        ranked.append((score, res))
-    ranked.sort(key=lambda item: -item[0])
+    pb = [limits.Pb[0] + f * (limits.Pb[1] - limits.Pb[0]) for f in FORCE_LEVELS]
+    pt = [limits.Pt[0] + f * (limits.Pt[1] - limits.Pt[0]) for f in FORCE_LEVELS]
+    for th in _angles(z, terr, limits):
+        for b in pb:
+            for t in pt:
+                res = exact.step(z, np.array([th, b, t]), terr, beta)
+                tried += 1
+                if not res.success or res.next_apex[0] <= z[0]:
+                    continue
+                depth = chk.edge_distance(terr, res.foothold[0])
+                if not depth >= chk.FOOT_CLEARANCE:
+                    continue
+                xd, y_rel = res.next_apex[1], res.next_apex[2] - res.foothold[1]
+                in_range = SPEED_RANGE[0] <= xd <= SPEED_RANGE[1]
+                off_gait = (abs(xd - goal[0]) + abs(y_rel - goal[2])) / GAIT_SCALE
+                ranked.append((in_range, min(depth, DEPTH_ENOUGH) / DEPTH_ENOUGH - off_gait,
+                               res))
+    ranked.sort(key=lambda item: (not item[0], -item[1]))
     if margin is not None:
-        ranked = [item for item in ranked if viable(item[1].next_apex, terr, limits, margin)]
+        ranked = [item for item in ranked if viable(item[2].next_apex, terr, limits, margin)]
     if not ranked:
         return None
     if plannable is not None:
-        for _, res in ranked[:LOOKAHEAD]:
+        for *_, res in ranked[:LOOKAHEAD]:
             if plannable(res.next_apex):
                 return Recovery(res, True, tried)
-    return Recovery(ranked[0][1], False, tried)
+    return Recovery(ranked[0][2], False, tried)
 
 
 def viable(z, terr, limits, margin):

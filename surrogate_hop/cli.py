@@ -98,7 +98,7 @@ def _cmd_run(args):
     print(f"planner      {args.planner}, "
           + ("full-horizon baseline" if args.baseline else f"horizon {args.horizon:g}") + extra)
     if not plant.nominal:
-        print(f"plant        {_describe_plant(plant)}")
+        print(f"plant        {plant.describe()}")
     stop = rec["status"] + (f" ({rec['status_detail']})" if rec["status_detail"] else "")
     print(f"result       {'success' if result.success else 'FAILED: ' + stop}, "
           f"{len(rec['steps'])} steps, distance {rec['distance']:.3f}")
@@ -115,31 +115,10 @@ def _cmd_run(args):
     for st in rec["steps"]:
         checks[st["check"]] = checks.get(st["check"], 0) + 1
     print(f"exact checks {', '.join(f'{k} {v}' for k, v in sorted(checks.items())) or 'none'}"
-          + (f" (recovery: a safe step searched on the exact map when no plan's first "
-             f"step passed)" if "recovery" in checks else ""))
+          + (" (recovery: a safe step searched on the exact map where no plan's first "
+             "step passed)" if "recovery" in checks else ""))
     print(f"wrote        {os.path.join(out, 'run.json')}" + (f", {fig}" if fig else ""))
     return 0 if result.success else 1
-
-
-def _describe_plant(plant):
-    parts = []
-    if plant.beta != planner_beta():
-        parts.append(f"leg gain {plant.beta:g}")
-    if plant.force_scale != 1.0:
-        parts.append(f"forces x{plant.force_scale:g}")
-    if plant.angle_scale != 1.0:
-        parts.append(f"leg angle x{plant.angle_scale:g}")
-    if plant.apex_noise != (0.0, 0.0):
-        sx, sy = plant.apex_noise
-        parts.append(f"apex noise sigma {sx:g}" + (f"/{sy:g}" if sy != sx else "")
-                     + f" (seed {plant.seed})")
-    parts += [f"push {d:+g} on xd at x >= {x:g}" for x, d in plant.pushes]
-    return ", ".join(parts)
-
-
-def planner_beta():
-    from .exact import BETA
-    return BETA
 
 
 def _writable_folder(path):
@@ -472,6 +451,10 @@ def main(argv=None):
     except KeyboardInterrupt:
         print(f"surrogate-hop {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # the reader of stdout went away (``| head``): nothing more to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -87,6 +87,22 @@ class Plant:
         """True if this plant is the nominal exact map."""
         return self == Plant()
 
+    def describe(self):
+        """One line: how this plant differs from the nominal one."""
+        parts = []
+        if self.beta != exact.BETA:
+            parts.append(f"leg gain {self.beta:g}")
+        if self.force_scale != 1.0:
+            parts.append(f"forces x{self.force_scale:g}")
+        if self.angle_scale != 1.0:
+            parts.append(f"leg angle x{self.angle_scale:g}")
+        if self.apex_noise != (0.0, 0.0):
+            sx, sy = self.apex_noise
+            parts.append(f"apex noise sigma {sx:g}" + (f"/{sy:g}" if sy != sx else "")
+                         + f" (seed {self.seed})")
+        parts += [f"push {d:+g} on xd at x >= {x:g}" for x, d in self.pushes]
+        return ", ".join(parts) or "nominal"
+
     def to_dict(self):
         return {"beta": self.beta, "force_scale": self.force_scale,
                 "angle_scale": self.angle_scale, "apex_noise": list(self.apex_noise),

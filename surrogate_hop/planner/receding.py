@@ -41,6 +41,7 @@ class RunResult:
     options: PlannerOptions = field(default_factory=PlannerOptions)
     status_detail: str = None    # what stopped a failed run (the check's or the plant's status)
     failed_step: dict = None     # the step on which the plant fell, if it did
+    final_error: list = None     # the arrival apex's speed and height less the goal's
 
     @property
     def distance(self):
@@ -81,6 +82,7 @@ class RunResult:
             "plant": self.plant.to_dict(), "options": self.options.to_dict(),
             "terrain": {"blocks": self.terrain.blocks.tolist(), "length": self.terrain.length},
             "start": dict(self.start), "steps": self.steps, "failed_step": self.failed_step,
+            "final_error": self.final_error,
             "distance": self.distance, "energy": self.energy,
             "mcot": _none_if_nan(self.mcot),
             "plan_time_s": _stats(t), "realtime": self.realtime(),
@@ -290,60 +292,29 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         e0 = model.exact_evaluations
         sigma = errors.sigma
         margin = tightening.viability_margin(options, sigma)
-        robust = margin != (0.0, 0.0)
         plan = hp.plan(z, view, terr.length, goal, tightening.backoffs(options, sigma))
         counters["exact_evaluations_planning"] += model.exact_evaluations - e0
         counters["solves"] += plan.solves
         counters["sqp_iterations"] += plan.iterations
         counters["admm_iterations"] += plan.qp_iterations
         counters["osqp_solves"] += plan.osqp_solves
-        refusal = "no_plan" if not plan.candidates else None
-        executed = fragile = None
-        for rank, cand in enumerate(plan.candidates):
-            u, feet, apexes = hp.unpack(cand, z)
-            final = cand.terminal == "final" and cand.N == 1
-            res, check, evals = chk.check_step(z, u[0], apexes[1], terr, limits, beta, final,
-                                               foothold=feet[0])
-            counters["exact_evaluations_check"] += evals
-            if check not in chk.EXECUTABLE:
-                refusal = check
-            elif robust and not recovery.viable(res.next_apex, terr, limits, margin):
-                fragile = fragile or (cand, res, check, rank)
-            else:
-                executed = (cand, res, check, rank)
-                break
-        rec = None
-        if executed is None and options.recovery and (fragile is None or robust):
-            rec = _recover(hp, z, terr, limits, beta, goal, margin if fragile else None)
-        if rec is not None and fragile is not None:
-            refusal = "not_viable"
-        if executed is None and rec is None and fragile is not None:
-            executed = fragile        # no viable step at all: the plan's is the best left
-            counters["fragile_steps"] += 1
-        if executed is not None:
-            cand, res, check, rank = executed
-            counters["repairs"] += check != "ok"
-            counters["fallbacks"] += rank > 0
-            counters["infeasible_plans"] += plan.fallback
-            hp.previous = cand
-            plan_steps = cand.N
-        else:
-            if rec is None:
-                status, detail = ("no_safe_step" if options.recovery else refusal), refusal
-                break
-            counters["recoveries"] += 1
-            counters["exact_evaluations_check"] += rec.tried
-            hp.previous = None     # nothing to shift: the recovery step was no plan's
-            res, check, plan_steps = rec.result, "recovery", 0
+        choice = choose_step(hp, plan, z, terr, limits, beta, goal, options, margin, counters)
+        if choice.result is None:
+            status = "no_safe_step" if options.recovery else choice.refusal
+            detail = choice.refusal
+            break
+        res, check = choice.result, choice.check
+        hp.previous = choice.candidate     # None after a recovery: nothing to shift
+        plan_steps = choice.candidate.N if choice.candidate is not None else 0
         if plant.nominal:
             done, z_next, disturbance = res, res.next_apex.copy(), np.zeros(2)
         else:
             done, z_next, disturbance = executor.execute(z, res.control, terr)
         record = step_record(z, res, plan.time_s, check, plan_steps, done, z_next,
                              disturbance, executor, chk.edge_distance(terr, done.foothold[0]))
-        record["plan_feasible"] = not plan.fallback and executed is not None
+        record["plan_feasible"] = not plan.fallback and choice.candidate is not None
         if check == "recovery":
-            record["recovery_before"] = refusal
+            record["recovery_before"] = choice.refusal
         if not done.success:
             # the plant fell: what it did is recorded, but it is no step taken
             status, detail, failed = "fell", done.status_name, record
@@ -363,13 +334,69 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
                    and abs(z[2] - goal[1]) <= chk.FINAL_TOLERANCE)
     if status == "ok" and not success:
         status = "final_conditions_missed"
-    counters["final_error"] = [float(z[1] - goal[0]), float(z[2] - goal[1])] \
-        if status in ("ok", "final_conditions_missed") else None
+    final_error = ([float(z[1] - goal[0]), float(z[2] - goal[1])]
+                   if status in ("ok", "final_conditions_missed") else None)
     return RunResult(success=success, status=status, planner=planner, horizon=float(horizon),
                      baseline=False, terrain=terr, start=start, steps=steps,
                      leg_length=float(leg_length), counters=counters,
                      extra_steps=extra_steps, plant=plant, options=options,
-                     status_detail=detail, failed_step=failed)
+                     status_detail=detail, failed_step=failed, final_error=final_error)
+
+
+@dataclass
+class Choice:
+    """The step to execute at an apex, and how it was chosen."""
+    result: object          # exact.StepResult on the nominal map: what the check ran
+    check: str              # the check's verdict, or "recovery"
+    candidate: object       # the plan it is the first step of (None: a recovery step)
+    refusal: str = None     # why no plan's first step was taken (a recovery's reason, or a stop's)
+
+
+def choose_step(hp, plan, z, terr, limits, beta, goal, options, margin, counters):
+    """The step to execute at apex ``z`` (a Choice whose result is None
+    where no step is safe, with the last refusal).
+
+    The plans' first steps go through the exact check, cheapest first. The
+    first that passes and leaves a next apex viable under ``margin``
+    (``recovery.viable``; no test where the margin is zero) is taken.
+    Where none passes, or none that passes is viable, a recovery step is
+    searched (viable under the margin in the second case); where there is
+    none, the cheapest step that passed is taken all the same."""
+    robust = margin != (0.0, 0.0)
+    refusal = "no_plan" if not plan.candidates else None
+    fragile = None
+    for rank, cand in enumerate(plan.candidates):
+        u, feet, apexes = hp.unpack(cand, z)
+        final = cand.terminal == "final" and cand.N == 1
+        res, check, evals = chk.check_step(z, u[0], apexes[1], terr, limits, beta, final,
+                                           foothold=feet[0])
+        counters["exact_evaluations_check"] += evals
+        if check not in chk.EXECUTABLE:
+            refusal = check
+            continue
+        taken = Choice(res, check, cand)
+        if robust and not recovery.viable(res.next_apex, terr, limits, margin):
+            fragile = fragile or taken
+            continue
+        return _count(taken, rank, plan, counters)
+    if options.recovery:
+        rec = _recover(hp, z, terr, limits, beta, goal, margin if fragile else None)
+        if rec is not None:
+            counters["recoveries"] += 1
+            counters["exact_evaluations_check"] += rec.tried
+            return Choice(rec.result, "recovery", None,
+                          "not_viable" if fragile else refusal)
+    if fragile is not None:
+        counters["fragile_steps"] += 1     # no viable step at all: the plan's is the best left
+        return _count(fragile, plan.candidates.index(fragile.candidate), plan, counters)
+    return Choice(None, None, None, refusal)
+
+
+def _count(choice, rank, plan, counters):
+    counters["repairs"] += choice.check != "ok"
+    counters["fallbacks"] += rank > 0
+    counters["infeasible_plans"] += plan.fallback
+    return choice
 
 
 def _recover(hp, z, terr, limits, beta, goal, margin=None):

@@ -9,7 +9,7 @@ import pytest
 from surrogate_hop import exact
 from surrogate_hop.cli import main
 from surrogate_hop.errors import SurrogateHopError
-from surrogate_hop.planner import Plant, PlannerOptions, recovery, tightening
+from surrogate_hop.planner import Plant, PlannerOptions, recovery, regions, tightening
 from surrogate_hop.planner import check as chk
 from surrogate_hop.planner.nlp import Limits
 from surrogate_hop.planner.receding import make_model, run
@@ -93,10 +93,15 @@ def test_no_error_no_tightening_and_the_later_footholds_grow_with_it():
     assert tightening.viability_margin(opt, np.zeros(2)) == (0.0, 0.0)
 
 
-def test_shrunk_boxes_keep_a_quarter_and_the_preview_cut():
-    b = np.array([[1.0, 3.0, 0, 0], [4.0, 4.2, 0, 0], [5.0, 7.9, 0, 0]])
-    tightening.shrink_boxes(b, (0.05, 0.3), cut=8.0)
-    np.testing.assert_allclose(b[:, :2], [[1.05, 2.95], [4.05, 4.15], [5.3, 7.9]])
+def test_backed_off_boxes_keep_a_quarter_and_the_preview_cut():
+    # safe intervals [0.1, 2.9], [4.1, 4.3], [5.1, 7.9] (edge margin 0.1);
+    # the view is cut at 8.0
+    view = Terrain([[0.0, 3.0, 0.0], [4.0, 4.4, 0.0], [5.0, 8.0, 0.0]], length=8.0)
+    regs = regions.Regions(view)
+    b = regs.start_bounds((0, 1, 2), 0.0, backoff=(0.05, 0.3), cut=8.0)
+    np.testing.assert_allclose(b[:, :2], [[0.15, 2.85], [4.15, 4.25], [5.4, 7.9]])
+    np.testing.assert_array_equal(regs.start_bounds((0, 1, 2), 0.0)[:, :2],
+                                  view.safe_intervals())
 
 
 # -- the check's physical rule ----------------------------------------------------

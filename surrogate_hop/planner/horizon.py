@@ -19,7 +19,6 @@ import numpy as np
 from . import regions
 from .nlp import FINAL, NV, RECEDING, HorizonNLP, X, XC, XD, Y
 from .options import PlannerOptions
-from .tightening import shrink_boxes
 from .sqp import STALL_ITERATIONS, SQPSolver
 
 FEASIBLE_TOL = 1e-4   # max constraint violation of a usable plan: only its first step is
@@ -446,8 +445,7 @@ class HorizonPlanner:
             if N not in targeted:
                 nlp.set_target(z0, view, target)
                 targeted.add(N)
-            nlp.set_start(shrink_boxes(regs.start_bounds(seq, z0[0]),
-                                       backoff, cut))  # (solve clips w_start to them)
+            nlp.set_start(regs.start_bounds(seq, z0[0], backoff, cut))  # (solve clips w_start)
             if not warm:
                 solver.reset_hessian()
             solver.max_iter, solver.abandon, solver.stall_iterations = (

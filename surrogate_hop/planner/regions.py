@@ -23,7 +23,7 @@ from functools import lru_cache
 import numpy as np
 from numba import njit
 
-from ..terrain import ppval
+from ..terrain import EDGE_MARGIN, ppval
 from .nlp import NV, PB, PT, THETA, V, X, XC, XD, Y
 
 # Loose kinematic envelopes used only to prune sequences (not constraints).
@@ -241,12 +241,19 @@ class Regions:
                            float(v_range[0]), float(v_range[1]), _COS_THETA0,
                            final_state is not None, float(xd_last), float(y_last))
 
-    def start_bounds(self, seq, x0):
+    def start_bounds(self, seq, x0, backoff=(0.0, 0.0), cut=np.inf):
         """A start's foothold boxes and clearances, (N, 4): columns 0-1
-        :meth:`foothold_boxes`, 2-3 :meth:`clearances` (one kernel call)."""
+        :meth:`foothold_boxes`, 2-3 :meth:`clearances` (one kernel call).
+
+        ``backoff`` = (first, later): each box moved that far inward at
+        both ends, or a quarter of its width where that is less (a short
+        box keeps its middle half); a box that ends at the preview's
+        ``cut`` less the edge margin keeps that end, which is no edge of
+        the terrain (``planner/tightening.py``)."""
         out = np.empty((len(seq), 4))
         _start_bounds_kernel(self._safe, self._tops, self._blocks,
-                             np.array(seq, dtype=np.int64), float(x0), out)
+                             np.array(seq, dtype=np.int64), float(x0), float(backoff[0]),
+                             float(backoff[1]), float(cut) - EDGE_MARGIN - 1e-9, out)
         return out
 
     def clearances(self, seq, x0):
@@ -283,9 +290,10 @@ def _tops_kernel(blocks, safe, tops, heights):
 
 
 @njit(cache=True)
-def _start_bounds_kernel(safe, tops, blocks, seq, x0, out):
+def _start_bounds_kernel(safe, tops, blocks, seq, x0, back_first, back_later, cut_end, out):
     """:meth:`Regions.start_bounds`: per foothold i on interval k = seq[i],
-    the interval, then (x_L, H) of :func:`clearances`: the tops of the
+    the interval (backed off; its right end kept where it reaches
+    ``cut_end``), then (x_L, H) of :func:`clearances`: the tops of the
     blocks whose right end x_b lies in (start, x_L], start = max(x_L -
     CLEARANCE_REACH, x0 for the first foothold, else the left end of the
     previous foothold's interval), H their highest if above the landing
@@ -299,7 +307,9 @@ def _start_bounds_kernel(safe, tops, blocks, seq, x0, out):
             xb = blocks[b, 1]
             if start < xb <= xl + 1e-12:
                 H = max(H, blocks[b, 2])
-        out[i, 0], out[i, 1] = safe[k, 0], safe[k, 1]
+        b = min(back_first if i == 0 else back_later, 0.25 * (safe[k, 1] - safe[k, 0]))
+        out[i, 0] = safe[k, 0] + b
+        out[i, 1] = safe[k, 1] if safe[k, 1] >= cut_end else safe[k, 1] - b
         out[i, 2], out[i, 3] = xl, (H if H > h else -np.inf)
 
 

@@ -11,7 +11,8 @@ plant it is not, and the tightening grows with it:
 
 - every foothold after the first keeps ``backoff_gain`` times the
   estimated apex error (speed plus height) more inside its safe interval
-  (at most ``backoff_max``), on top of the fixed ``foothold_backoff``;
+  (at most ``backoff_max``), on top of the fixed ``foothold_backoff``
+  (applied to the start's boxes by ``regions.Regions.start_bounds``);
 - the executed step's next apex must be viable (``recovery.viable``) under
   a disturbance of ``viability_sigmas`` times the estimated error.
 
@@ -23,7 +24,6 @@ from collections import deque
 
 import numpy as np
 
-from ..terrain import EDGE_MARGIN
 
 ERROR_WINDOW = 8        # steps the error scale is estimated over
 MAD_TO_SIGMA = 1.4826   # median absolute deviation -> standard deviation (Gaussian)
@@ -60,20 +60,3 @@ def viability_margin(options, sigma):
     """The disturbance (dxd, dy) the next apex must absorb."""
     fixed = np.array(options.viability_margin)
     return tuple(float(v) for v in np.maximum(fixed, options.viability_sigmas * np.asarray(sigma)))
-
-
-def shrink_boxes(bounds, backoff, cut=np.inf):
-    """Foothold boxes (columns 0-1 of ``bounds``) moved inward at both ends
-    by ``backoff`` = (first box, later boxes), or by a quarter of a box's
-    width where that is less (a short box keeps its middle half), in place.
-    A box that ends at the preview's ``cut`` (less the edge margin) keeps
-    that end: the cut is no edge of the terrain, and the next replan sees
-    past it."""
-    if backoff[0] <= 0.0 and backoff[1] <= 0.0:
-        return bounds
-    want = np.full(bounds.shape[0], backoff[1])
-    want[0] = backoff[0]
-    b = np.minimum(want, 0.25 * (bounds[:, 1] - bounds[:, 0]))
-    bounds[:, 0] += b
-    bounds[:, 1] -= np.where(bounds[:, 1] >= cut - EDGE_MARGIN - 1e-9, 0.0, b)
-    return bounds

@@ -90,7 +90,10 @@ def tasks_for(groups, terrains, noise_seeds, push_x, options):
 
 
 def _option(text):
+    """NAME=VALUE -> (name, value): true/false, a number, or A,B a pair."""
     name, _, value = text.partition("=")
+    if value.lower() in ("true", "false"):
+        return name, value.lower() == "true"
     vals = [float(v) for v in value.split(",")]
     return name, (tuple(vals) if len(vals) > 1 else vals[0])
 

@@ -365,7 +365,7 @@ def build_parser():
     g.add_argument("--foothold-backoff", type=_pair(0.0, 0.5), metavar="FIRST[,LATER]",
                    help="planned footholds keep this far inside their safe intervals: the "
                         "first one, and the later ones, which grow further with the apex error "
-                        "the planner measures (default 0,0.05)")
+                        "the planner measures (default 0.05,0.05)")
     g.add_argument("--theta-backoff", type=_number(0.0, 10.0), metavar="DEG",
                    help="planned leg angles keep DEG degrees inside their bounds (default 0)")
     g.add_argument("--no-recovery", action="store_true",

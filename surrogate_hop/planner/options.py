@@ -62,7 +62,7 @@ class PlannerOptions:
         A run that has not arrived after this many steps stops with status
         "max_steps"; None: 2 D / D_min + 10 for a terrain of length D.
     """
-    foothold_backoff: tuple = (0.0, 0.05)
+    foothold_backoff: tuple = (0.05, 0.05)
     backoff_gain: float = 3.0
     backoff_max: float = 0.2
     theta_backoff: float = 0.0

@@ -54,6 +54,10 @@ def run_one(task):
             "success": bool(r.success), "status": r.status, "detail": r.status_detail,
             "steps": len(r.steps), "mcot": r.mcot if r.success else None,
             "recoveries": r.counters["recoveries"],
+            # stopped at the apex right after a disturbance of 0.1 or more in
+            # xd or y: the disturbance itself left no safe step
+            "stopped_after_kick": bool(r.steps and not r.success
+                                       and max(map(abs, r.steps[-1]["disturbance"])) >= 0.1),
             "push_x": r.steps[min(PUSH_APEX, len(r.steps) - 1)]["apex"][0] if r.steps else 0.0,
             "plan_times_s": [float(t) for t in r.plan_times()]}
 
@@ -134,6 +138,8 @@ def main():
         ok = [r for r in rs if r["success"]]
         # MCOT is energy over distance: mean over the runs that arrived
         stops = Counter(f"{r['status']}" + (f" ({r['detail']})" if r["detail"] else "")
+                        + (" right after a disturbance >= 0.1" if r["stopped_after_kick"]
+                           else "")
                         for r in rs if not r["success"])
         print(f"| {label} | {len(ok)} / {len(rs)} | {sum(r['recoveries'] > 0 for r in rs)} | "
               f"{', '.join(f'{k} {v}' for k, v in stops.most_common()) or '-'} | "

@@ -154,6 +154,7 @@ def warm_up(model, limits=None):
         hp.plan(z, terr.crop(x, x + 4.0), terr.length, goal)
     sqp.load_kernels()   # the restoration QP's kernels, if these plans needed none
     regions.load_kernels()   # and the shifted plan's (these plans have none to shift)
+    recovery.viable(np.array([START["x"], START["xd"], START["y"]]), terr, Limits(), (0.0, 0.0))
     exact.step(np.array([START["x"], START["xd"], START["y"]]),
                np.array([np.radians(15.0), 1.0, 1.0]), terr)
     gc.freeze()
@@ -358,11 +359,11 @@ def choose_step(hp, plan, z, terr, limits, beta, goal, options, margin, counters
 
     The plans' first steps go through the exact check, cheapest first. The
     first that passes and leaves a next apex viable under ``margin``
-    (``recovery.viable``; no test where the margin is zero) is taken.
+    (``recovery.viable``: with a zero margin, a safe foothold from the next
+    apex itself) is taken.
     Where none passes, or none that passes is viable, a recovery step is
     searched (viable under the margin in the second case); where there is
     none, the cheapest step that passed is taken all the same."""
-    robust = margin != (0.0, 0.0)
     refusal = "no_plan" if not plan.candidates else None
     fragile = None
     for rank, cand in enumerate(plan.candidates):
@@ -375,7 +376,7 @@ def choose_step(hp, plan, z, terr, limits, beta, goal, options, margin, counters
             refusal = check
             continue
         taken = Choice(res, check, cand)
-        if robust and not recovery.viable(res.next_apex, terr, limits, margin):
+        if not recovery.viable(res.next_apex, terr, limits, margin):
             fragile = fragile or taken
             continue
         return _count(taken, rank, plan, counters)

@@ -15,13 +15,15 @@ and replans from where it lands:
    they are ranked by how deep inside the block the foot lands (up to
    DEPTH_ENOUGH) and how near the next apex is to the start's gait
    (speed, and height above the block it left);
-4. the first of the best LOOKAHEAD from whose next apex the planner finds
-   a plan is taken, else the best; with no candidate, there is no safe
+4. of the best LOOKAHEAD whose next apex still has a safe foothold
+   (:func:`viable`), the first from which the planner finds a plan is
+   taken, else the first of them; with no candidate, there is no safe
    step.
 """
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .. import exact
 from ..exact import stepmap as _sm
@@ -33,7 +35,8 @@ FORCE_LEVELS = (0.0, 0.25, 0.5, 0.75, 1.0)  # Pb and Pt tried, as fractions of t
 DEPTH_ENOUGH = 0.3     # a foot this far inside its block is as good as any deeper
 GAIT_SCALE = 0.2       # a speed or height this far off the start's costs as much as DEPTH_ENOUGH
 LOOKAHEAD = 4          # best candidates tried for a plan from their next apex
-VIABLE_THETAS = 13     # leg angles tried for a foothold from a disturbed apex
+VIABLE_THETAS = 31     # leg angles tried for a foothold from a disturbed apex (0.8 deg apart)
+VIABLE_SPEED_MIN = 0.4  # slower apexes vault backward at most leg angles (exact/status.py)
 SPEED_RANGE = (0.6, 1.8)   # next apex speeds a recovery aims within, where it can
 
 
@@ -104,41 +107,60 @@ def search(z, terr, limits, goal, beta=exact.BETA, plannable=None, margin=None):
                 ranked.append((in_range, min(depth, DEPTH_ENOUGH) / DEPTH_ENOUGH - off_gait,
                                res))
     ranked.sort(key=lambda item: (not item[0], -item[1]))
-    if margin is not None:
-        ranked = [item for item in ranked if viable(item[2].next_apex, terr, limits, margin)]
-    if not ranked:
-        return None
+    # the best LOOKAHEAD whose next apex still has a safe foothold (under
+    # ``margin``, where one is given), in rank order
+    best = []
+    for *_, res in ranked:
+        if viable(res.next_apex, terr, limits, margin or (0.0, 0.0)):
+            best.append(res)
+            if len(best) == LOOKAHEAD:
+                break
+    if not best:
+        # from every safe step's apex no foot lands safely: the next apex
+        # is as far as the hopper gets (a margin asked for, none at all)
+        return None if margin is not None or not ranked else Recovery(ranked[0][2], False, tried)
     if plannable is not None:
-        for *_, res in ranked[:LOOKAHEAD]:
+        for res in best:
             if plannable(res.next_apex):
                 return Recovery(res, True, tried)
-    return Recovery(ranked[0][2], False, tried)
+    return Recovery(best[0], False, tried)
 
 
 def viable(z, terr, limits, margin):
     """Whether a foot can still land safely from apex ``z`` disturbed by up
-    to ``margin`` = (dxd, dy): from each corner of that box some leg angle
-    within the bounds puts the foot down FOOT_CLEARANCE or more inside a
-    block top (the descent is closed form: no integration). An apex at or
-    past the end of the terrain is viable.
+    to ``margin`` = (dxd, dy): from each corner of that box (from ``z``
+    itself where the margin is zero) some leg angle within the bounds puts
+    the foot down FOOT_CLEARANCE or more inside a block top (the descent is
+    closed form: no integration), and the speed is at least
+    VIABLE_SPEED_MIN. An apex at or past the end of the terrain is viable.
 
-    The plan of a replan lands its first step where the next replan can
-    still choose; a plan whose next apex is not viable sits where a small
-    error leaves no safe foothold at all (a low apex before a stair up, a
-    fast one near a block's end)."""
+    A plan can be cheap and still leave an apex from which a small error
+    leaves no safe foothold at all (a low apex before a stair up, a fast one
+    near a block's end)."""
     if z[0] >= terr.length:
         return True
-    blocks = terr.blocks
     thetas = np.linspace(limits.theta[0], limits.theta[1], VIABLE_THETAS)
-    for dxd in (-margin[0], margin[0]):
-        for dy in (-margin[1], margin[1]):
-            x, xd, y = z[0], z[1] + dxd, z[2] + dy
-            if not xd > 0:
-                return False
-            for th in thetas:
-                status, x_c, _ = _sm.touchdown_on_blocks(x, xd, y, th, blocks)
-                if status == exact.OK and chk.edge_distance(terr, x_c) >= chk.FOOT_CLEARANCE:
-                    break
-            else:
+    dxds = (-margin[0], margin[0]) if margin[0] > 0 else (0.0,)
+    dys = (-margin[1], margin[1]) if margin[1] > 0 else (0.0,)
+    for dxd in dxds:
+        for dy in dys:
+            if not _lands_safely(float(z[0]), float(z[1] + dxd), float(z[2] + dy), thetas,
+                                 terr.blocks, chk.FOOT_CLEARANCE):
                 return False
     return True
+
+
+@njit(cache=True)
+def _lands_safely(x, xd, y, thetas, blocks, clearance):
+    """Whether some leg angle of ``thetas`` lands the foot ``clearance`` or
+    more inside a block top from apex (x, xd, y)."""
+    if not xd >= VIABLE_SPEED_MIN:
+        return False
+    for th in thetas:
+        status, x_c, _ = _sm.touchdown_on_blocks(x, xd, y, th, blocks)
+        if status != exact.OK:
+            continue
+        j = np.searchsorted(blocks[:, 0], x_c, side="right") - 1
+        if j >= 0 and min(x_c - blocks[j, 0], blocks[j, 1] - x_c) >= clearance:
+            return True
+    return False

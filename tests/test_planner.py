@@ -10,7 +10,7 @@ import osqp
 import pytest
 
 from surrogate_hop.errors import SurrogateHopError
-from surrogate_hop.planner import horizon, regions
+from surrogate_hop.planner import PlannerOptions, horizon, regions
 from surrogate_hop.planner.check import EXECUTABLE, FINAL_TOLERANCE, foothold_is_safe
 from surrogate_hop.planner.horizon import (APEX_HEIGHT_BAND, APEX_SPEED_BAND,
                                            FEASIBLE_TOL, FINAL_EARLY, QP_ADMM_LIMITS,
@@ -756,8 +756,12 @@ def test_extra_steps_must_be_a_small_whole_number(k):
 
 def test_final_plan_starts_before_the_preview_reaches_the_end():
     """From FINAL_EARLY before the preview reaches D, the plan ends past D at
-    the goal speed and height, with every foothold inside the preview."""
-    hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
+    the goal speed and height, with every foothold inside the preview. (At
+    0.05 past the switch a final plan that ends 0.1 past D, the default
+    arrival margin, needs a foothold beyond the preview: the replan then
+    solves the receding problem, as the next test shows; 0.02 fits.)"""
+    hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0,
+                        options=PlannerOptions(arrival_margin=0.02))
     goal = (1.1, 1.2, 1.2)
     terr = Terrain.flat()
     x_switch = terr.length - FINAL_EARLY - 4.0

@@ -12,14 +12,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import checks
 from ..errors import SurrogateHopError
 from . import stance as _st
 from . import stepmap as _sm
-from .status import BETA, LEG_FLOOR, OK, STATUS, STATUS_CODE, STANCE_TIME_MAX
+from .status import (ATOL_RANGE, BETA, BETA_RANGE, INPUT_LIMIT, LEG_FLOOR, OK, RTOL_RANGE,
+                     STATUS, STATUS_CODE, STANCE_TIME_MAX)
 
 __all__ = ["STATUS", "STATUS_CODE", "OK", "BETA", "LEG_FLOOR", "STANCE_TIME_MAX",
+           "INPUT_LIMIT", "BETA_RANGE", "RTOL_RANGE", "ATOL_RANGE",
            "INPUT_COLUMNS", "OUTPUT_COLUMNS", "step_flat_batch", "step",
-           "StepResult", "step_trajectory"]
+           "StepResult", "step_trajectory", "check_parameters", "as_input_rows"]
 
 INPUT_COLUMNS = ("xd", "y_rel", "theta", "Pb", "Pt")
 OUTPUT_COLUMNS = ("dx", "xd_next", "y_rel_next", "E")
@@ -30,25 +33,64 @@ FULL_COLUMNS = ("dx", "xd_next", "y_rel_next", "E", "E_spring", "E_Pb", "E_Pt",
 RTOL = ATOL = 1e-12   # the paper's integrator tolerances
 
 
-def _check_tolerances(beta, rtol, atol):
-    for name, v in (("beta", beta), ("rtol", rtol), ("atol", atol)):
-        if not (np.isfinite(v) and v > 0):
-            raise SurrogateHopError(f"{name} must be a positive finite number, got {v!r}")
-    if rtol < 100 * np.finfo(float).eps:
-        raise SurrogateHopError(f"rtol={rtol!r} is below what double precision can deliver; "
-                                "use rtol >= 1e-14")
+def check_parameters(beta, rtol, atol):
+    """The map's leg gain and DOP853 tolerances as floats, each checked
+    against its range (``BETA_RANGE``, ``RTOL_RANGE``, ``ATOL_RANGE``);
+    SurrogateHopError naming the value and its range otherwise. The command
+    line's ``--beta``, ``--rtol`` and ``--atol`` are checked here too."""
+    return (checks.real_number(beta, "beta", *BETA_RANGE, hint="the leg gain k l0 / (m g)"),
+            checks.real_number(rtol, "rtol", *RTOL_RANGE,
+                               hint="DOP853's relative tolerance (default 1e-12)"),
+            checks.real_number(atol, "atol", *ATOL_RANGE,
+                               hint="DOP853's absolute tolerance (default 1e-12)"))
 
 
-def as_input_rows(Q):
+def as_input_rows(Q, name="Q"):
     """Validate and convert input rows: a C-contiguous float64 array (n, 5)
-    with columns INPUT_COLUMNS (a single row of 5 is accepted)."""
-    Q = np.asarray(Q, dtype=np.float64)
+    with columns INPUT_COLUMNS (a single row of 5 is accepted).
+
+    Real numbers only: complex, boolean, string and object entries are
+    refused (SurrogateHopError), not converted. Non-finite entries are
+    accepted: such a row is a ``bad_input`` step, not an error.
+    """
+    Q = checks.real_array(Q, name, hint=f"columns {INPUT_COLUMNS}")
     if Q.ndim == 1 and Q.shape[0] == 5:
         Q = Q[None, :]
     if Q.ndim != 2 or Q.shape[1] != 5:
-        raise SurrogateHopError(f"Q must have shape (n, 5) with columns {INPUT_COLUMNS}, "
+        raise SurrogateHopError(f"{name} must have shape (n, 5) with columns {INPUT_COLUMNS}, "
                                 f"got shape {Q.shape}")
-    return np.ascontiguousarray(Q)
+    return Q
+
+
+def _run_rows(kernel, Q, beta, rtol, atol, out, status):
+    """Run a row kernel so that every row ends with a status and, if failed, NaN.
+
+    ``out`` and ``status`` come in filled with NaN and NOT_RUN. A compiled
+    kernel that raises (numba raises ZeroDivisionError where Python would)
+    stops its thread's rows, and a parallel kernel may not even report it:
+    whatever rows are still NOT_RUN afterwards are run again one by one, and
+    a row that raises on its own is an integrator failure with NaN outputs.
+    """
+    try:
+        kernel(Q, beta, rtol, atol, out, status)
+    except Exception:       # noqa: BLE001 - any failure of the compiled code; see below
+        pass
+    for i in np.flatnonzero(status == NOT_RUN):
+        row_out = np.full((1, _sm.N_OUT), np.nan)
+        row_status = np.full(1, NOT_RUN, dtype=np.int64)
+        try:
+            _sm.flat_step_serial_kernel(Q[i:i + 1], beta, rtol, atol, row_out, row_status)
+        except Exception:   # noqa: BLE001
+            row_status[0] = NOT_RUN
+        if row_status[0] == NOT_RUN:
+            out[i] = np.nan
+            status[i] = STATUS_CODE["integrator_failure"]
+        else:
+            out[i] = row_out[0]
+            status[i] = row_status[0]
+
+
+NOT_RUN = -1    # status of a row before its kernel wrote it
 
 
 def step_flat_batch(Q, beta=BETA, rtol=RTOL, atol=ATOL, *, full=False, parallel=True):
@@ -76,14 +118,26 @@ def step_flat_batch(Q, beta=BETA, rtol=RTOL, atol=ATOL, *, full=False, parallel=
         (E_spring ... n_steps) are also given for steps that took off but
         failed in flight (no_apex, fell_backward).
     status : ndarray of int64, shape (n,)
-        0 = ok, else a code of ``STATUS``.
+        0 = ok, else a code of ``STATUS``. A row with a non-finite entry
+        or one beyond ``INPUT_LIMIT`` in size is ``bad_input``; a row the
+        integrator cannot compute is ``integrator_failure``; both have NaN
+        outputs.
+
+    Raises
+    ------
+    SurrogateHopError
+        Q is not an (n, 5) array of real numbers, or beta, rtol or atol is
+        outside its range (``BETA_RANGE``, ``RTOL_RANGE``, ``ATOL_RANGE``).
     """
-    _check_tolerances(beta, rtol, atol)
+    beta, rtol, atol = check_parameters(beta, rtol, atol)
+    full = checks.flag(full, "full")
+    parallel = checks.flag(parallel, "parallel")
     Q = as_input_rows(Q)
-    out = np.empty((Q.shape[0], _sm.N_OUT))
-    status = np.empty(Q.shape[0], dtype=np.int64)
+    # Filled, not empty: no row can come back with memory the kernel never wrote.
+    out = np.full((Q.shape[0], _sm.N_OUT), np.nan)
+    status = np.full(Q.shape[0], NOT_RUN, dtype=np.int64)
     kernel = _sm.flat_step_batch_kernel if parallel else _sm.flat_step_serial_kernel
-    kernel(Q, float(beta), float(rtol), float(atol), out, status)
+    _run_rows(kernel, Q, beta, rtol, atol, out, status)
     return (out if full else out[:, :4].copy()), status
 
 
@@ -116,19 +170,35 @@ class StepResult:
 
 
 def _blocks_of(terr):
-    blocks = getattr(terr, "blocks", terr)
-    blocks = np.ascontiguousarray(np.asarray(blocks, dtype=np.float64))
-    if blocks.ndim != 2 or blocks.shape[1] != 3 or blocks.shape[0] == 0:
-        raise SurrogateHopError("terrain must be a Terrain or an (m, 3) array of "
-                                "[x_left, x_right, height] blocks")
-    return blocks
+    """The blocks of a Terrain, or an (m, 3) array of blocks checked: finite
+    real numbers, 1 to ``terrain.BLOCKS_MAX`` rows, each of positive length,
+    sorted and not overlapping, within the terrain module's size limits.
+    (Unlike a Terrain, an array may start at x < 0 and is not merged.)"""
+    from .. import terrain as _terrain
+
+    if isinstance(terr, _terrain.Terrain):
+        return terr.blocks
+    b = checks.real_array(getattr(terr, "blocks", terr), "terrain blocks", shape=(None, 3),
+                          finite=True, hint="a Terrain or rows [x_left, x_right, height]")
+    if not 1 <= b.shape[0] <= _terrain.BLOCKS_MAX:
+        raise SurrogateHopError(f"terrain blocks: need 1 to {_terrain.BLOCKS_MAX} rows "
+                                f"[x_left, x_right, height], got {b.shape[0]}")
+    if np.any(np.abs(b[:, :2]) > _terrain.LENGTH_MAX) or np.any(
+            np.abs(b[:, 2]) > _terrain.HEIGHT_MAX):
+        raise SurrogateHopError(f"terrain blocks must lie within |x| <= "
+                                f"{_terrain.LENGTH_MAX:g} and |height| <= "
+                                f"{_terrain.HEIGHT_MAX:g} (leg lengths)")
+    if np.any(b[:, 1] <= b[:, 0]) or np.any(b[1:, 0] < b[:-1, 1]):
+        raise SurrogateHopError("terrain blocks must each have x_left < x_right and be "
+                                "sorted by x without overlapping")
+    return b
 
 
 def _as_vector(v, n, name):
-    a = np.asarray(v, dtype=np.float64).reshape(-1)
-    if a.shape[0] != n:
-        raise SurrogateHopError(f"{name} must have {n} entries, got {a.shape[0]}")
-    return a
+    a = checks.real_array(v, name)
+    if a.size != n:
+        raise SurrogateHopError(f"{name} must have {n} entries, got shape {a.shape}")
+    return a.reshape(n)
 
 
 def step(z, u, terr, beta=BETA, rtol=RTOL, atol=ATOL):
@@ -147,7 +217,7 @@ def step(z, u, terr, beta=BETA, rtol=RTOL, atol=ATOL):
     -------
     StepResult
     """
-    _check_tolerances(beta, rtol, atol)
+    beta, rtol, atol = check_parameters(beta, rtol, atol)
     z = _as_vector(z, 3, "apex z = (x, xd, y)")
     u = _as_vector(u, 3, "control u = (theta, Pb, Pt)")
     blocks = _blocks_of(terr)
@@ -155,14 +225,17 @@ def step(z, u, terr, beta=BETA, rtol=RTOL, atol=ATOL):
     fail = dict(apex=z, control=u, next_apex=nan3, energy=np.nan,
                 energy_parts=nan3, l_min=np.nan, t_touchdown=np.nan,
                 t_stance=np.nan, q_takeoff=np.nan)
-    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(u))) or z[1] <= 0:
+    # NaN fails the comparison: non-finite is out of range too
+    if not (np.all(np.abs(z) <= INPUT_LIMIT) and np.all(np.abs(u) <= INPUT_LIMIT)) or z[1] <= 0:
         return StepResult(status=STATUS_CODE["bad_input"], foothold=np.full(2, np.nan), **fail)
     status, x_c, h_c = _sm.touchdown_on_blocks(z[0], z[1], z[2], u[0], blocks)
     if status != OK:
         return StepResult(status=int(status), foothold=np.full(2, np.nan), **fail)
-    out = np.empty(_sm.N_OUT)
-    status = _sm.flat_step_row(np.array([z[1], z[2] - h_c, u[0], u[1], u[2]]),
-                               float(beta), float(rtol), float(atol), out)
+    row = np.array([[z[1], z[2] - h_c, u[0], u[1], u[2]]])
+    outs = np.full((1, _sm.N_OUT), np.nan)
+    codes = np.full(1, NOT_RUN, dtype=np.int64)
+    _run_rows(_sm.flat_step_serial_kernel, row, beta, rtol, atol, outs, codes)
+    out, status = outs[0], int(codes[0])
     if status != OK:
         return StepResult(status=int(status), foothold=np.array([x_c, h_c]), **fail)
     return StepResult(

@@ -140,6 +140,11 @@ def initial_step_guess(y0, f0, rtol, atol, t_span, scale, y1):
 @njit(cache=True)
 def initial_step_finish(h0, f0, f1, scale, t_span):
     """Second half of the initial step selection, from f1 = f(t0 + h0, y1)."""
+    if not h0 > 0.0:
+        # the probe step underflowed (rates beyond the tolerances' scale):
+        # no step can be taken, which the caller reports as a step underflow;
+        # dividing by h0 below would raise inside the compiled kernel
+        return 0.0
     n = f0.shape[0]
     acc = 0.0
     for i in range(n):

@@ -162,7 +162,11 @@ def integrate_phase(s0, force, sign, beta, events, directions, t_max, rtol, atol
     -------
     outcome : int
         Index into ``events`` of the event that ended the phase, or
-        PHASE_TIMEOUT / PHASE_STEP_UNDERFLOW / PHASE_TOO_MANY_STEPS.
+        PHASE_TIMEOUT / PHASE_STEP_UNDERFLOW / PHASE_TOO_MANY_STEPS. A phase
+        whose first step underflows (rates so large that Hairer's initial
+        step guess rounds to 0, ``dop853.initial_step_finish``) ends at once
+        with PHASE_STEP_UNDERFLOW: no division by a zero step, which numba
+        would raise as an exception from inside the kernel.
     t_end : float
         Phase duration.
     n_steps : int

@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import stance as st
-from .status import (BAD_INPUT, FELL_BACKWARD, FOOT_IN_DITCH, HIP_GROUND,
+from .status import (BAD_INPUT, FELL_BACKWARD, FOOT_IN_DITCH, HIP_GROUND, INPUT_LIMIT,
                      INTEGRATOR_FAILURE, LEG_COLLAPSE, NO_APEX, NO_TAKEOFF,
                      NO_TOUCHDOWN, OK, STANCE_TIME_MAX, TIMEOUT, TRIP)
 
@@ -75,8 +75,9 @@ def flat_step(xd, y_rel, theta, Pb, Pt, beta, rtol, atol, out,
         OK or a failure code of ``status.py``.
     """
     out[:] = np.nan
-    if not (np.isfinite(xd) and np.isfinite(y_rel) and np.isfinite(theta)
-            and np.isfinite(Pb) and np.isfinite(Pt)):
+    # finite and at most INPUT_LIMIT in size (NaN fails every comparison)
+    if not (abs(xd) <= INPUT_LIMIT and abs(y_rel) <= INPUT_LIMIT and abs(theta) <= INPUT_LIMIT
+            and abs(Pb) <= INPUT_LIMIT and abs(Pt) <= INPUT_LIMIT):
         return BAD_INPUT
     if xd <= 0.0 or abs(theta) >= 0.5 * np.pi or Pb < 0.0 or Pt < 0.0:
         return BAD_INPUT

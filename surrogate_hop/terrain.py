@@ -24,6 +24,7 @@ import numba
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline, PchipInterpolator
 
+from . import checks
 from .errors import SurrogateHopError
 
 # ---------------------------------------------------------------------------
@@ -34,6 +35,14 @@ DEFAULT_LENGTH = 22.0     # terrain length D of the paper's three runs
 FIRST_BLOCK_MIN = 2.0     # the first block holds the start (apex x = 0) and the
                           # first short steps before the first edge
 LAST_BLOCK_MIN = 1.5      # the last block holds the final steps to x >= D
+# Sane limits on a terrain, checked by the constructor (so by every generator
+# and file): far beyond the paper's terrains (22 leg lengths, 9-20 blocks,
+# rises of 0.25), and small enough that building the smooth views, planning
+# and drawing a figure take seconds, not minutes.
+LENGTH_MAX = 1000.0       # longest terrain, in leg lengths
+BLOCKS_MAX = 1000         # most blocks
+HEIGHT_MAX = 100.0        # largest |height| of a block, in leg lengths
+JSON_BYTES_MAX = 10_000_000   # largest terrain file read (1000 blocks take ~70 kB)
 
 # Stepping stones (paper Sec. 5.1): 9 stones, 8 ditches, all at height 0.
 STONES_COUNT = 9
@@ -213,20 +222,15 @@ def _blocks_from_pieces(pieces, heights, length):
 
 
 def _check_seed(seed):
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise SurrogateHopError(f"seed must be a non-negative integer, got {seed!r}")
-    return int(seed)
+    return checks.seed(seed, "terrain seed")
 
 
 def _check_length(length, name, lo=None, hi=None):
-    try:
-        length = float(length)
-    except (TypeError, ValueError):
-        raise SurrogateHopError(f"{name}: length must be a number, got {length!r}") from None
-    if not math.isfinite(length) or length <= 0.0:
-        raise SurrogateHopError(f"{name}: length must be finite and positive, got {length!r}")
-    if (lo is not None and length < lo) or (hi is not None and length > hi):
-        allowed = f"in [{lo:g}, {hi:g}]" if hi is not None else f">= {lo:g}"
+    length = checks.real_number(length, f"{name}: length", 0.0, LENGTH_MAX, lo_open=True,
+                                hint="a positive terrain length in leg lengths")
+    hi = LENGTH_MAX if hi is None else min(hi, LENGTH_MAX)
+    if (lo is not None and length < lo) or length > hi:
+        allowed = f"in [{lo:g}, {hi:g}]" if lo is not None else f"<= {hi:g}"
         raise SurrogateHopError(
             f"{name}: cannot fit the terrain into length {length:g}; use a length {allowed}")
     return length
@@ -239,11 +243,9 @@ def _check_nu(nu):
 
 
 def _as_points(x):
-    """Query points as a float64 array and whether the input was a scalar."""
-    try:
-        xa = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise SurrogateHopError(f"x must be a number or an array of numbers, got {x!r}") from None
+    """Query points as a float64 array and whether the input was a scalar
+    (real numbers only: a complex or string x is refused, not converted)."""
+    xa = checks.real_array(x, "x")
     return xa, xa.ndim == 0
 
 
@@ -305,13 +307,8 @@ class Terrain:
         if length is None:
             length = last
         else:
-            try:
-                length = float(length)
-            except (TypeError, ValueError):
-                raise SurrogateHopError(
-                    f"terrain length must be a number, got {length!r}") from None
-            if not math.isfinite(length):
-                raise SurrogateHopError(f"terrain length must be finite, got {length!r}")
+            length = checks.real_number(length, "terrain length", 0.0, LENGTH_MAX,
+                                        lo_open=True, hint="a positive length in leg lengths")
             if length < last - TOUCH_TOLERANCE:
                 raise SurrogateHopError(
                     f"terrain length {length:g} is shorter than the last block's "
@@ -325,12 +322,8 @@ class Terrain:
 
     @staticmethod
     def _validated_blocks(blocks):
-        try:
-            b = np.array(blocks, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise SurrogateHopError(
-                "terrain blocks must be an (m, 3) array of numbers: rows "
-                "[x_left, x_right, height]") from None
+        b = checks.real_array(blocks, "terrain blocks",
+                              hint="rows [x_left, x_right, height] of numbers")
         b = b + 0.0   # -0.0 -> 0.0, so equal terrains hash equal
         if b.ndim != 2 or b.shape[1] != 3:
             raise SurrogateHopError(
@@ -338,11 +331,27 @@ class Terrain:
                 f"got shape {b.shape}")
         if b.shape[0] == 0:
             raise SurrogateHopError("a terrain needs at least one block [x_left, x_right, height]")
+        if b.shape[0] > BLOCKS_MAX:
+            raise SurrogateHopError(
+                f"a terrain may have at most {BLOCKS_MAX} blocks, got {b.shape[0]}; "
+                "split it into shorter terrains")
         bad = ~np.isfinite(b).all(axis=1)
         if bad.any():
             i = int(np.argmax(bad))
             raise SurrogateHopError(
                 f"terrain block {i} {b[i].tolist()} has a non-finite value; use finite numbers")
+        far = (np.abs(b[:, :2]) > LENGTH_MAX).any(axis=1)
+        if far.any():
+            i = int(np.argmax(far))
+            raise SurrogateHopError(
+                f"terrain block {i} {b[i].tolist()} lies beyond x = {LENGTH_MAX:g}; "
+                f"block ends must lie in [0, {LENGTH_MAX:g}] (leg lengths)")
+        high = np.abs(b[:, 2]) > HEIGHT_MAX
+        if high.any():
+            i = int(np.argmax(high))
+            raise SurrogateHopError(
+                f"terrain block {i} {b[i].tolist()} has height {b[i, 2]:g}; heights must "
+                f"lie in [-{HEIGHT_MAX:g}, {HEIGHT_MAX:g}] (leg lengths)")
         short = b[:, 1] - b[:, 0] <= TOUCH_TOLERANCE
         if short.any():
             i = int(np.argmax(short))
@@ -658,19 +667,30 @@ class Terrain:
             raise SurrogateHopError(
                 "terrain is missing the key 'blocks' (a list of [x_left, x_right, height])")
         length = d.get("length")
-        if isinstance(length, bool) or not (length is None or isinstance(length, numbers.Real)):
-            raise SurrogateHopError(f"terrain 'length' must be a number, got {length!r}")
+        if length is not None:
+            length = checks.real_number(length, "terrain 'length'", 0.0, LENGTH_MAX,
+                                        lo_open=True, hint="a positive length in leg lengths")
         blocks = d["blocks"]
         if not isinstance(blocks, (list, tuple, np.ndarray)):
             raise SurrogateHopError(
                 f"terrain 'blocks' must be a list of [x_left, x_right, height], got {blocks!r}")
-        for row in blocks:
+        if len(blocks) > BLOCKS_MAX:
+            raise SurrogateHopError(
+                f"a terrain may have at most {BLOCKS_MAX} blocks, got {len(blocks)}")
+        rows = []
+        for i, row in enumerate(blocks):
             if (not isinstance(row, (list, tuple, np.ndarray)) or len(row) != 3
                     or any(isinstance(v, bool) or not isinstance(v, numbers.Real) for v in row)):
                 raise SurrogateHopError(
-                    f"terrain block {row!r} is not a list of three numbers "
+                    f"terrain block {checks.shown(row)} is not a list of three numbers "
                     "[x_left, x_right, height]")
-        return cls(blocks, length)
+            try:
+                rows.append([float(v) for v in row])
+            except OverflowError:   # JSON reads a 400-digit number as an int
+                raise SurrogateHopError(
+                    f"terrain block {i} {checks.shown(row)} holds a number too large for a "
+                    f"float; block ends must lie in [0, {LENGTH_MAX:g}]") from None
+        return cls(rows, length)
 
     def to_json(self, path):
         """Write :meth:`to_dict` as JSON to ``path``."""
@@ -694,17 +714,27 @@ class Terrain:
         """
         try:
             with open(path, encoding="utf-8") as f:
-                text = f.read()
+                text = f.read(JSON_BYTES_MAX + 1)
         except FileNotFoundError:
             raise SurrogateHopError(f"terrain file {str(path)!r} not found; check the path") from None
-        except (OSError, UnicodeDecodeError) as e:
+        except IsADirectoryError:
+            raise SurrogateHopError(f"terrain file {str(path)!r} is a folder; give a .json "
+                                    "file") from None
+        except (OSError, UnicodeDecodeError, TypeError) as e:
             raise SurrogateHopError(f"cannot read terrain file {str(path)!r}: {e}") from None
+        if len(text) > JSON_BYTES_MAX:
+            raise SurrogateHopError(f"terrain file {str(path)!r} is over "
+                                    f"{JSON_BYTES_MAX / 1e6:g} MB; a terrain of "
+                                    f"{BLOCKS_MAX} blocks takes well under 1 MB")
         try:
             d = json.loads(text)
         except json.JSONDecodeError as e:
             raise SurrogateHopError(
                 f"terrain file {str(path)!r} is not valid JSON ({e.msg} at line {e.lineno}); "
                 'expected {"blocks": [[x_left, x_right, height], ...], "length": L}') from None
+        except (ValueError, RecursionError) as e:   # e.g. an integer of over 4300 digits
+            raise SurrogateHopError(f"terrain file {str(path)!r} cannot be read as a "
+                                    f"terrain: {checks.shown(str(e), 120)}") from None
         try:
             return cls.from_dict(d)
         except SurrogateHopError as e:
@@ -953,7 +983,9 @@ class Terrain:
 # ---------------------------------------------------------------------------
 
 def _flat(seed, length=DEFAULT_LENGTH):
-    """Level ground; the seed is accepted for a uniform signature and ignored."""
+    """Level ground; the seed is checked like every seed (a uniform signature)
+    and otherwise ignored."""
+    _check_seed(seed)
     return Terrain.flat(length)
 
 

@@ -15,7 +15,7 @@ Only the apex height *relative to the contact height* is sampled: the flat map
 is invariant under a vertical shift of apex and ground together (tested in
 ``tests/test_dataset.py``), so one flat map serves every block height.
 
-File layout (format "surrogate-hop-dataset", version 1)::
+File layout (format "surrogate-hop-dataset", version 2)::
 
     /inputs      (n, 5) float64   xd, y_rel, theta [rad], Pb, Pt
     /outputs     (n, 4) float64   dx, xd_next, y_rel_next, E   (NaN: failed step)
@@ -25,18 +25,29 @@ File layout (format "surrogate-hop-dataset", version 1)::
                                   leg took off)
     /chunk_done  (n_chunks,) bool chunk k holds rows [k c, (k+1) c), c = chunk_size
 
-and root attributes for everything needed to reproduce or resume the file
-(beta, tolerances, box, sampler, seed, versions, column names, ``complete``).
+The four row arrays are chunked by c rows, each chunk with a fletcher32
+checksum, and allocated in full when the file is created (version 1, still
+read and resumed, had gzip-compressed chunks allocated as written). Root
+attributes hold everything needed to reproduce or resume the file (beta,
+tolerances, box, sampler, seed, versions, column names, ``complete``).
 
-Crash safety: a chunk's rows are written and flushed before its
-``chunk_done`` flag is set and flushed, so a killed run (even SIGKILL) loses
-at most the chunk in flight, and ``generate(..., resume=True)`` recomputes
-exactly the missing chunks; any chunk of the design can be drawn on its own,
-so the resumed file equals an uninterrupted one byte for byte. HDF5 file
-locking stays on (it stops two writers on one file); the kernel drops the
-lock of a dead process, so a killed file needs no clean-up. To peek at a
-file while it is being written, open it with ``h5py.File(path, "r",
-locking=False)``.
+Crash safety: the file is created whole (all its space, filled with NaN and
+status -1) under a temporary name and renamed into place, so a full disk is
+found before any work and ``--force`` replaces an old file only by a
+complete skeleton. A chunk's rows are then written, flushed, synced to disk
+and read back before its ``chunk_done`` flag is set, flushed and synced, so
+a killed run (even SIGKILL) or a failed write loses at most the chunk in
+flight and the file never marks rows done that it does not hold;
+``generate(..., resume=True)`` reads back the chunks marked done (a damaged
+one is named and computed again) and recomputes exactly the missing ones;
+any chunk of the design can be drawn on its own, so the resumed file equals
+an uninterrupted one byte for byte. A writer holds an exclusive lock on the
+sidecar file ``PATH.lock`` from before it opens, creates or replaces the
+file, so a second writer (``--force`` included) is refused and changes
+nothing; HDF5 file locking stays on too (it stops a reader and a writer).
+The kernel drops the locks of a dead process, so a killed file needs no
+clean-up. To peek at a file while it is being written, open it with
+``h5py.File(path, "r", locking=False)``.
 
 >>> from surrogate_hop import dataset
 >>> info = dataset.generate("ds.h5", n=20_000)          # doctest: +SKIP
@@ -44,11 +55,15 @@ locking=False)``.
 >>> ds.inputs.shape, ds.outputs.shape                   # doctest: +SKIP
 ((20000, 5), (20000, 4))
 """
+import contextlib
+import errno
 import json
 import math
 import os
+import re
 import signal
 import sys
+import tempfile
 import threading
 import time
 import warnings
@@ -58,7 +73,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from . import exact
+from . import checks, exact, files
 from .errors import SurrogateHopError
 
 __all__ = ["Box", "DEFAULT_BOX", "parse_box", "design", "generate", "DatasetInfo",
@@ -67,7 +82,12 @@ __all__ = ["Box", "DEFAULT_BOX", "parse_box", "design", "generate", "DatasetInfo
            "FORMAT_VERSION", "NOT_COMPUTED"]
 
 FORMAT = "surrogate-hop-dataset"   # root attribute that marks our files
-FORMAT_VERSION = 1                 # bump on any change of layout or meaning
+FORMAT_VERSION = 2                 # bump on any change of layout or meaning:
+# 1: gzip-compressed chunks, allocated as they are written;
+# 2: uncompressed chunks with fletcher32 checksums, all allocated when the
+#    file is created (a full disk is found before any work, and a chunk is
+#    rewritten in place). Files of version 1 are still read and resumed.
+READ_FORMAT_VERSIONS = (1, 2)
 
 SAMPLING_COORDINATES = ("xd", "v_td", "theta", "Pb", "Pt")
 INPUT_COLUMNS = exact.INPUT_COLUMNS      # (xd, y_rel, theta, Pb, Pt)
@@ -83,13 +103,22 @@ _OUTPUT_INDEX = [exact.FULL_COLUMNS.index(c) for c in OUTPUT_COLUMNS]
 SAMPLERS = ("sobol", "lhs")
 NOT_COMPUTED = -1          # status fill value: the row's chunk is not done yet
 SOBOL_MAX_POINTS = 2 ** 30  # scipy's Sobol engine with its default 30 bits
+N_MAX = 100_000_000        # most rows of a dataset: a 12 GB file, hours on 2 cores
+LHS_MAX_POINTS = 10_000_000  # a Latin hypercube is drawn whole: 400 MB at this n
 # HDF5 caps a chunk at 4 GiB; far below that a huge chunk already defeats
 # the point of chunks (progress, and the work lost to an interrupt).
 MAX_CHUNK_SIZE = 2 ** 24
-COMPRESSION = dict(compression="gzip", compression_opts=4, shuffle=True)
-# gzip rather than lzf: every HDF5 build reads it. Level 4 costs far less
-# than the step map itself; random doubles barely shrink, but the NaN and
-# status columns do.
+CHECKSUM = dict(fletcher32=True)
+# A checksum per chunk and no compression (format 2): a corrupt chunk is
+# found on reading and named, and with a fixed chunk size all space is
+# allocated at creation. Compression saved ~20 % (gzip barely shrinks random
+# doubles) at the price of allocating as the chunks come, where a full disk
+# shows up mid-run.
+
+# The row arrays: columns (None: a vector), dtype, fill value.
+_ROW_LAYOUT = {"inputs": (5, np.float64, np.nan), "outputs": (4, np.float64, np.nan),
+               "status": (None, np.int8, -1), "stance": (6, np.float64, np.nan)}
+_ROW_ARRAYS = tuple(_ROW_LAYOUT)
 
 # Attributes that must match for --resume to append to a file.
 _RESUME_KEYS = ("n", "seed", "sampler", "chunk_size", "beta", "rtol", "atol", "box")
@@ -114,8 +143,8 @@ class Box:
     names = SAMPLING_COORDINATES
 
     def __post_init__(self):
-        low = np.array(self.low, dtype=np.float64).reshape(-1)
-        high = np.array(self.high, dtype=np.float64).reshape(-1)
+        low = checks.real_array(self.low, "the box's lower ends").reshape(-1).copy()
+        high = checks.real_array(self.high, "the box's upper ends").reshape(-1).copy()
         if low.shape != (5,) or high.shape != (5,):
             raise SurrogateHopError(
                 f"a box needs 5 lower and 5 upper ends {self.names}, got "
@@ -244,7 +273,7 @@ def inputs_to_sampling(Q):
 
 
 def _as_rows(A, name):
-    A = np.asarray(A, dtype=np.float64)
+    A = checks.real_array(A, name)
     if A.ndim == 1 and A.shape[0] == 5:
         A = A[None, :]
     if A.ndim != 2 or A.shape[1] != 5:
@@ -349,11 +378,11 @@ def design(n, seed=0, sampler="sobol", *, start=0, stop=None):
     """
     from scipy.stats import qmc
 
-    n = _positive_int(n, "n")
+    n = checks.whole_number(n, "n", 1, N_MAX)
     seed = _seed(seed)
     sampler = _sampler(sampler, n)
-    stop = n if stop is None else int(stop)
-    start = int(start)
+    stop = n if stop is None else checks.whole_number(stop, "stop")
+    start = checks.whole_number(start, "start")
     if not 0 <= start <= stop <= n:
         raise SurrogateHopError(f"design rows {start}:{stop} are outside 0:{n}")
     if sampler == "lhs":
@@ -395,6 +424,9 @@ class DatasetInfo:
         Rows computed by this call.
     settings : dict
         The options the file was written with (for the resume hint).
+    repaired : list of (int, str)
+        Chunks that were marked done but failed their check on ``resume``
+        (checksum, status or inputs), and why; they were computed again.
     """
     path: str
     n: int
@@ -405,6 +437,7 @@ class DatasetInfo:
     rows_per_second: float
     n_computed: int = 0
     settings: dict = field(default_factory=dict, repr=False)
+    repaired: list = field(default_factory=list)
 
     @property
     def success_rate(self):
@@ -422,6 +455,10 @@ class DatasetInfo:
                      if name != "ok" and c]
             if fails:
                 lines.append("  failed: " + ", ".join(fails))
+        if self.repaired:
+            lines.append(f"  recomputed {len(self.repaired)} damaged chunk"
+                         f"{'s' * (len(self.repaired) > 1)}: "
+                         + ", ".join(str(k) for k, _ in self.repaired))
         if self.n_computed:
             lines.append(f"  computed {self.n_computed} rows in {self.elapsed:.1f} s "
                          f"({self.rows_per_second:,.0f} rows/s)")
@@ -437,11 +474,25 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
              force=False, progress=True):
     """Sample the exact flat-contact step map into an HDF5 file, chunk by chunk.
 
-    Each chunk of ``chunk_size`` design rows is computed in parallel over the
-    cores, written and flushed, and only then marked in ``/chunk_done`` (and
-    flushed again), so a crash or a kill loses at most the chunk in flight;
-    ``resume=True`` computes the chunks not yet done, bit-identical to an
-    uninterrupted run.
+    The file is created whole first (every chunk allocated, filled with NaN
+    and status NOT_COMPUTED, the attributes written) in a temporary file
+    that is then renamed onto ``path``, so a disk too small is found before
+    any work and an existing file is replaced only by a complete skeleton.
+    Each chunk of ``chunk_size`` design rows is then computed in parallel
+    over the cores, written in place, flushed and synced to disk, read back
+    and compared (every chunk carries a fletcher32 checksum), and only then
+    marked in ``/chunk_done`` (flushed and synced again). So a crash, a kill
+    or a failed write loses at most the chunk in flight, the file never
+    marks rows done that it does not hold, and ``resume=True`` computes
+    exactly the missing chunks, bit-identical to an uninterrupted run.
+
+    ``resume=True`` first reads back every chunk marked done: one that fails
+    its checksum, holds no computed status or differs from the design is
+    named on stderr and computed again.
+
+    A lock on the sidecar file ``PATH.lock`` is taken before the file is
+    opened, created or replaced: a second writer (``force`` included) is
+    refused and changes nothing.
 
     Ctrl-C and SIGTERM finish writing the chunk in flight, close the file and
     raise KeyboardInterrupt (a second signal raises at once; the file is still
@@ -452,17 +503,18 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
     path : str or Path
         HDF5 file to write.
     n : int
-        Rows of the design.
+        Rows of the design, 1 <= n <= N_MAX (LHS_MAX_POINTS for "lhs").
     seed : int
-        Seed of the design.
+        Seed of the design, 0 <= seed <= 2**63 - 1.
     sampler : {"sobol", "lhs"}
         See ``design``.
     box : Box, optional
         Sampled box in sampling coordinates (default ``DEFAULT_BOX``).
     beta, rtol, atol : float
-        Leg gain and DOP853 tolerances of the exact map.
+        Leg gain and DOP853 tolerances of the exact map, within
+        ``exact.BETA_RANGE``, ``RTOL_RANGE``, ``ATOL_RANGE``.
     chunk_size : int
-        Rows per work chunk and per HDF5 chunk.
+        Rows per work chunk and per HDF5 chunk, 1 .. MAX_CHUNK_SIZE.
     resume : bool
         Complete an existing file written with the same options (n, seed,
         sampler, box, beta, rtol, atol, chunk_size); a missing file is started.
@@ -478,43 +530,55 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
     Raises
     ------
     SurrogateHopError
-        Bad options, an unwritable path, an existing file without ``force``
-        or ``resume``, or a file that cannot be resumed.
+        Bad options, an unwritable path, too little free space, an existing
+        file without ``force`` or ``resume``, a file another process is
+        writing, a file that cannot be resumed, or a failed write (the
+        message says how many rows the file holds and how to resume it).
     KeyboardInterrupt
         On Ctrl-C or SIGTERM, after the finished chunks are safely recorded.
     """
     t_start = time.perf_counter()
+    resume = checks.flag(resume, "resume")
+    force = checks.flag(force, "force")
+    progress = checks.flag(progress, "progress")
     settings = _settings(n, seed, sampler, box, beta, rtol, atol, chunk_size)
     n, chunk_size = settings["n"], settings["chunk_size"]
     box = settings["box"]
     if resume and force:
         raise SurrogateHopError("--resume and --force exclude each other: resume keeps "
                                 "the file, force starts it over")
-    # The exact map's own checks of beta/rtol/atol, before touching the file;
-    # this also loads the compiled kernel so the progress bar times the work only.
-    exact.step_flat_batch(np.empty((0, 5)), settings["beta"], settings["rtol"],
-                          settings["atol"], full=True)
     path = _writable_path(path)
     shown = str(path)
     settings["path"] = shown
-
     if path.exists() and not (resume or force):
         raise SurrogateHopError(f"{shown} exists; use --force to overwrite it or "
                                 "--resume to complete it")
+    # Loads the compiled kernel, so that the progress bar times the work only.
+    exact.step_flat_batch(np.empty((0, 5)), settings["beta"], settings["rtol"],
+                          settings["atol"], full=True)
+
     n_computed = 0
     t_compute = 0.0
-    # The signal guard spans opening to closing, so no signal can land
-    # between the last write and the close.
-    with _StopOnSignal() as stop:
-        f = _open_for_resume(path, settings) if resume and path.exists() else _create(path, settings)
+    # The lock comes before anything opens, creates or replaces the file; the
+    # signal guard spans opening to closing, so no signal can land between
+    # the last write and the close.
+    with files.OutputLock(path, "dataset"), _StopOnSignal() as stop:
+        if resume and path.exists():
+            f, repaired = _open_for_resume(path, settings)
+        else:
+            files.ensure_space(path, _file_bytes(n, chunk_size), "dataset")
+            f, repaired = _create(path, settings), []
         bar = None
+        k = None
         try:
             done = np.asarray(f["chunk_done"][:], dtype=bool)
             todo = np.flatnonzero(~done)
             if len(todo):
                 from tqdm import tqdm
 
-                f.attrs["complete"] = False
+                if bool(f.attrs.get("complete", False)):
+                    f.attrs["complete"] = False
+                    _sync(f)
                 # A Latin hypercube is one object of n points: draw it once.
                 U_all = design(n, settings["seed"], "lhs") if settings["sampler"] == "lhs" else None
                 bar = tqdm(total=n, initial=int(_row_mask(done, n, chunk_size).sum()),
@@ -528,35 +592,140 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
                 Q = box.to_inputs(U)
                 F, status = exact.step_flat_batch(Q, settings["beta"], settings["rtol"],
                                                   settings["atol"], full=True, parallel=True)
-                f["inputs"][a:b] = Q
-                f["outputs"][a:b] = F[:, _OUTPUT_INDEX]
-                f["status"][a:b] = status.astype(np.int8)
-                f["stance"][a:b] = F[:, _STANCE_INDEX]
-                f.flush()
-                # Marked only once the rows are on disk: a kill before this
-                # line leaves the chunk to be recomputed, never half-trusted.
-                f["chunk_done"][k] = True
-                f.flush()
+                rows = {"inputs": Q, "outputs": F[:, _OUTPUT_INDEX],
+                        "status": status.astype(np.int8), "stance": F[:, _STANCE_INDEX]}
+                _write_chunk(f, a, b, rows)
+                _sync(f)
+                problem = _chunk_problem(f, a, b, rows)
+                if problem:
+                    raise _WriteCheckFailed(problem)
+                # Marked only once the rows are on disk and read back: a kill
+                # or a failed write before this line leaves the chunk to be
+                # recomputed, never half-trusted.
+                _mark_done(f, k)
+                _sync(f)
+                done[k] = True
                 t_compute += time.perf_counter() - t0
                 n_computed += b - a
                 bar.update(b - a)
                 if stop.requested:
                     raise KeyboardInterrupt
-            done = np.asarray(f["chunk_done"][:], dtype=bool)
-            complete = bool(done.all())
+            k = None
+            complete = bool(np.asarray(f["chunk_done"][:], dtype=bool).all())
+            if complete != done.all():
+                raise _WriteCheckFailed("the chunk flags read back differ from the ones written")
             f.attrs["complete"] = complete
-            rows = _row_mask(done, n, chunk_size)
-            counts = _status_counts(f["status"][:], rows)
+            _sync(f)
+            rows_done = _row_mask(done, n, chunk_size)
+            counts = _status_counts(f["status"][:], rows_done)
+        except (OSError, _WriteCheckFailed) as exc:
+            raise _write_failure(shown, settings, exc, k, done) from None
         finally:
             if bar is not None:
                 bar.close()
-            f.close()
+            _close(f)
     # A signal that came after the last chunk stops nothing: the work is done.
     return DatasetInfo(
-        path=shown, n=n, n_done=int(rows.sum()), complete=complete, status_counts=counts,
+        path=shown, n=n, n_done=int(rows_done.sum()), complete=complete, status_counts=counts,
         elapsed=time.perf_counter() - t_start,
         rows_per_second=n_computed / t_compute if n_computed else float("nan"),
-        n_computed=n_computed, settings=settings)
+        n_computed=n_computed, settings=settings, repaired=repaired)
+
+
+class _WriteCheckFailed(Exception):
+    """A chunk read back differs from what was written (a write lost silently)."""
+
+
+def _write_chunk(f, a, b, rows):
+    """Rows a:b of every row array, in place: the one place a chunk's rows
+    are written (tests replace it to inject write errors)."""
+    for name in _ROW_ARRAYS:
+        f[name][a:b] = rows[name]
+
+
+def _mark_done(f, k):
+    """Set chunk k's flag in /chunk_done (a byte rewritten in place)."""
+    f["chunk_done"][k] = True
+
+
+def _sync(f):
+    """Flush HDF5's buffers to the file and the file to the disk (fsync)."""
+    f.flush()
+    try:
+        fd = f.id.get_vfd_handle()
+    except Exception:  # noqa: BLE001 - a driver without a file descriptor: flush only
+        return
+    if isinstance(fd, int) and fd >= 0:
+        os.fsync(fd)
+
+
+def _close(f):
+    """Close after a failure too; the file's flags are already what is on disk."""
+    try:
+        f.close()
+    except Exception:  # noqa: BLE001 - the close of a failed file must not hide its error
+        pass
+
+
+def _chunk_problem(f, a, b, rows=None):
+    """Why rows a:b of the file cannot be trusted, or None.
+
+    Reads every row array back (with the chunk cache off the read comes from
+    the file, and HDF5 checks the chunk's fletcher32 checksum); with ``rows``,
+    compares the bytes with what was written; without, checks that the
+    status column holds step codes and the outputs are finite exactly where
+    the step is ok.
+    """
+    try:
+        got = {name: f[name][a:b] for name in _ROW_ARRAYS}
+    except (OSError, KeyError, ValueError, RuntimeError) as exc:
+        return f"cannot be read back ({_reason(exc)})"
+    if rows is not None:
+        for name in _ROW_ARRAYS:
+            if got[name].tobytes() != np.ascontiguousarray(rows[name], got[name].dtype).tobytes():
+                return f"reads back different from what was written to /{name}"
+        return None
+    status = got["status"].astype(np.int64)
+    if not np.isin(status, list(exact.STATUS)).all():
+        return "is marked done but its status column holds codes of no step"
+    ok = status == exact.OK
+    finite = np.isfinite(got["outputs"]).all(axis=1)
+    nan = np.isnan(got["outputs"]).all(axis=1)
+    if not (np.array_equal(finite, ok) and np.all(nan | ok)):
+        return "holds outputs that do not match its status column"
+    return None
+
+
+_HDF5_REASON = re.compile(r"error message = '([^']*)'")
+
+
+def _reason(exc):
+    """The operating system's words for a failed write or read, briefly."""
+    if getattr(exc, "strerror", None):
+        return exc.strerror
+    text = str(exc)
+    m = _HDF5_REASON.search(text)
+    if m:
+        return m.group(1)
+    return text.splitlines()[0][:200] if text else type(exc).__name__
+
+
+def _write_failure(path, settings, exc, k, done):
+    """The one-line error of a failed write: where, why, what the file holds."""
+    n, chunk_size = settings["n"], settings["chunk_size"]
+    where = ""
+    if k is not None:
+        a, b = _chunk_rows(k, n, chunk_size)
+        where = f" at chunk {int(k)} (rows {a}-{b - 1})"
+    held = int(_row_mask(done, n, chunk_size).sum())
+    reason = _reason(exc)
+    if getattr(exc, "errno", None) in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) \
+            or "space" in reason.lower():
+        reason += " (the disk or a quota is full, or a file-size limit is reached)"
+    return SurrogateHopError(
+        f"writing {path} failed{where}: {reason}; the file is marked incomplete and holds "
+        f"{held} of {n} rows, each checked; fix the cause, then continue it with: "
+        + _resume_command(path, settings))
 
 
 def _chunk_rows(k, n, chunk_size):
@@ -616,76 +785,52 @@ class _StopOnSignal:
 
 def _settings(n, seed, sampler, box, beta, rtol, atol, chunk_size):
     """Validated options, as stored in (and compared against) the file."""
-    n = _positive_int(n, "n")
-    chunk_size = _positive_int(chunk_size, "chunk_size")
-    if chunk_size > MAX_CHUNK_SIZE:
-        raise SurrogateHopError(f"chunk_size={chunk_size} is too large; use at most "
-                                f"{MAX_CHUNK_SIZE} rows (a few thousand is plenty)")
+    n = checks.whole_number(n, "n", 1, N_MAX, hint="the number of samples")
+    chunk_size = checks.whole_number(chunk_size, "chunk_size", 1, MAX_CHUNK_SIZE,
+                                     hint="rows per chunk; a few thousand is plenty")
     box = DEFAULT_BOX if box is None else box
     if not isinstance(box, Box):
         raise SurrogateHopError(f"box must be a dataset.Box (see parse_box), got "
                                 f"{type(box).__name__}")
-    floats = {}
-    for name, v in (("beta", beta), ("rtol", rtol), ("atol", atol)):
-        try:
-            floats[name] = float(v)
-        except (TypeError, ValueError):
-            raise SurrogateHopError(f"{name} must be a number, got {v!r}") from None
+    beta, rtol, atol = exact.check_parameters(beta, rtol, atol)
     return dict(n=n, seed=_seed(seed), sampler=_sampler(sampler, n), box=box,
-                chunk_size=chunk_size, **floats)
-
-
-def _positive_int(v, name):
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
-        raise SurrogateHopError(f"{name} must be a whole number >= 1, got {v!r}")
-    if v < 1:
-        raise SurrogateHopError(f"{name} must be >= 1, got {v}")
-    return int(v)
+                chunk_size=chunk_size, beta=beta, rtol=rtol, atol=atol)
 
 
 def _seed(v):
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 0:
-        raise SurrogateHopError(f"seed must be a whole number >= 0, got {v!r}")
-    return int(v)
+    return checks.seed(v, "seed")
 
 
 def _sampler(v, n):
-    if v not in SAMPLERS:
-        raise SurrogateHopError(f"unknown sampler {v!r}; use one of {', '.join(SAMPLERS)}")
+    v = checks.choice(v, "sampler", SAMPLERS)
     if v == "sobol" and n > SOBOL_MAX_POINTS:
         raise SurrogateHopError(f"n={n} exceeds the {SOBOL_MAX_POINTS} points of the Sobol "
                                 "engine; use a smaller n or --sampler lhs")
+    if v == "lhs" and n > LHS_MAX_POINTS:
+        raise SurrogateHopError(f"n={n} is too large for --sampler lhs, which draws the whole "
+                                f"design in memory: use n <= {LHS_MAX_POINTS} or --sampler sobol")
     return v
 
 
 def _writable_path(path):
-    """Path of a file we may create or rewrite, or a clear error."""
-    try:
-        path = Path(os.fspath(path)).expanduser()
-    except TypeError:
-        raise SurrogateHopError(f"the dataset path must be a file name, got {path!r}") from None
-    folder = path.parent
-    if path.is_dir():
-        raise SurrogateHopError(f"{path} is a folder; give a file name such as {path / 'dataset.h5'}")
-    if not folder.is_dir():
-        raise SurrogateHopError(f"folder {folder} does not exist; create it first or "
-                                "choose another path")
-    if path.exists():
-        if not os.access(path, os.W_OK):
-            raise SurrogateHopError(f"cannot write {path} (permission denied); choose another path")
-    elif not os.access(folder, os.W_OK | os.X_OK):
-        raise SurrogateHopError(f"cannot write in folder {folder} (permission denied); "
-                                "choose another path")
-    return path
+    """Path of a file we may create or rewrite, or a clear error (before any work)."""
+    return files.output_file(path, "dataset", force=True)
 
 
-def _open_h5(path, mode):
+def _file_bytes(n, chunk_size):
+    """Size of a dataset file of version 2 (all space allocated at creation)."""
+    n_chunks = -(-n // chunk_size)
+    row = 8 * (5 + 4 + len(STANCE_COLUMNS)) + 1
+    return n * row + n_chunks * (4 * 4 + 1 + 200) + 64_000
+
+
+def _open_h5(path, mode, **kwargs):
     """h5py.File with clear errors for the usual ways of failing.
 
-    HDF5 file locks (flock) are kept: they stop two writers, or a reader and
-    a writer, from using one file at once, and the kernel releases them when
-    a writer dies, even by SIGKILL, so a killed run can always be resumed.
-    "best-effort" ignores file systems without locks (some NFS mounts).
+    HDF5 file locks (flock) are kept: they stop a reader and a writer from
+    using one file at once, and the kernel releases them when a writer dies,
+    even by SIGKILL, so a killed run can always be resumed. "best-effort"
+    ignores file systems without locks (some NFS mounts).
     """
     import h5py
 
@@ -693,36 +838,46 @@ def _open_h5(path, mode):
         raise SurrogateHopError(f"{path} is not an HDF5 file; give a dataset written by "
                                 "'surrogate-hop dataset'")
     try:
-        return h5py.File(path, mode, locking="best-effort")
+        return h5py.File(path, mode, locking="best-effort", **kwargs)
     except BlockingIOError:
         raise SurrogateHopError(f"{path} is open in another process (is another "
                                 "'surrogate-hop dataset' writing it?); wait for it to "
                                 "finish or stop it") from None
     except OSError as exc:
-        raise SurrogateHopError(f"cannot open {path} as HDF5 ({exc}); if a run was "
-                                "killed while saving, start over with --force") from None
+        if mode != "w":
+            raise SurrogateHopError(f"cannot open {path} as HDF5 ({_reason(exc)}); the file "
+                                    "is damaged: start over with --force") from None
+        raise
 
 
 def _create(path, settings):
-    """A new, empty dataset file with all attributes; returned open."""
+    """A new dataset file with all its space allocated and all attributes.
+
+    Written as a temporary file beside ``path``, synced, and renamed onto
+    it: an existing file is replaced only by a complete skeleton, and a
+    failure (a full disk) leaves it as it was. Returned open for writing,
+    with the chunk cache off (writes and read-backs go to the file).
+    """
     import h5py
     import numba
     import scipy
 
     n, chunk_size = settings["n"], settings["chunk_size"]
     rows = min(chunk_size, n)    # an HDF5 chunk may not exceed a fixed dimension
-    f = _open_h5(path, "w")
+    tmp = None
+    f = None
     try:
-        f.create_dataset("inputs", shape=(n, 5), dtype=np.float64, chunks=(rows, 5),
-                         fillvalue=np.nan, **COMPRESSION)
-        f.create_dataset("outputs", shape=(n, 4), dtype=np.float64, chunks=(rows, 4),
-                         fillvalue=np.nan, **COMPRESSION)
-        f.create_dataset("status", shape=(n,), dtype=np.int8, chunks=(rows,),
-                         fillvalue=NOT_COMPUTED, **COMPRESSION)
-        f.create_dataset("stance", shape=(n, len(STANCE_COLUMNS)), dtype=np.float64,
-                         chunks=(rows, len(STANCE_COLUMNS)), fillvalue=np.nan, **COMPRESSION)
-        # Contiguous and allocated now: marking a chunk done then rewrites one
-        # byte in place instead of reallocating a compressed chunk.
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=files.TEMP_PREFIX, suffix=".h5")
+        os.close(fd)
+        f = _open_h5(tmp, "w", rdcc_nbytes=0)
+        for name, (cols, dtype, fill) in _ROW_LAYOUT.items():
+            shape = (n,) if cols is None else (n, cols)
+            chunks = (rows,) if cols is None else (rows, cols)
+            dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+            dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+            f.create_dataset(name, shape=shape, dtype=dtype, chunks=chunks, fillvalue=fill,
+                             dcpl=dcpl, **CHECKSUM)
+        # Contiguous: marking a chunk done rewrites one byte in place.
         f.create_dataset("chunk_done", data=np.zeros(-(-n // chunk_size), dtype=bool))
         a = f.attrs
         a["format"] = FORMAT
@@ -749,71 +904,202 @@ def _create(path, settings):
         a["h5py_version"] = h5py.__version__
         a["hdf5_version"] = h5py.version.hdf5_version
         a["complete"] = False
-        f.flush()
+        _sync(f)
+        os.replace(tmp, path)
+        tmp = None
+        files.fsync_folder(path.parent)
+    except OSError as exc:
+        if f is not None:
+            _close(f)
+        raise files.write_error(path, exc, "nothing was computed; an existing file is "
+                                           "unchanged") from None
     except BaseException:
-        f.close()
+        if f is not None:
+            _close(f)
         raise
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
     return f
 
 
-def _check_format(path, f):
-    """Raise unless f is a dataset of this format with its datasets in place."""
+def _stored_settings(path, f):
+    """The file's format checked and its attributes as validated settings.
+
+    Raises SurrogateHopError, naming the attribute, for a file that is not
+    a dataset of a version this package reads, or whose attributes or
+    arrays are missing, of the wrong type or out of range.
+    """
     fmt = f.attrs.get("format")
     if isinstance(fmt, bytes):
-        fmt = fmt.decode()
+        fmt = fmt.decode(errors="replace")
     if fmt != FORMAT:
         raise SurrogateHopError(f"{path} is an HDF5 file but not a surrogate-hop dataset "
                                 "(no format attribute); give a file written by "
                                 "'surrogate-hop dataset'")
-    version = int(f.attrs.get("format_version", -1))
-    if version > FORMAT_VERSION:
+    raw = _decode_attrs(f.attrs)
+    version = raw.get("format_version")
+    if isinstance(version, (int, np.integer)) and not isinstance(version, bool) \
+            and version > FORMAT_VERSION:
         raise SurrogateHopError(f"{path} has dataset format version {version}, newer than "
                                 f"this surrogate-hop ({__version__}) reads; upgrade the package")
-    if version != FORMAT_VERSION:
-        raise SurrogateHopError(f"{path} has unknown dataset format version {version}")
-    n = int(f.attrs["n"])
-    n_chunks = -(-n // int(f.attrs["chunk_size"]))
+    if version not in READ_FORMAT_VERSIONS or isinstance(version, bool):
+        raise SurrogateHopError(f"{path} has unknown dataset format version "
+                                f"{checks.shown(version)}; this package reads versions "
+                                f"{', '.join(map(str, READ_FORMAT_VERSIONS))}")
+
+    def attr(key, convert):
+        if key not in raw:
+            raise SurrogateHopError(f"{path} is a damaged dataset: attribute {key!r} is "
+                                    "missing; generate it again with --force")
+        try:
+            return convert(raw[key])
+        except SurrogateHopError as exc:
+            raise SurrogateHopError(f"{path} is a damaged dataset: attribute {key!r}: {exc}; "
+                                    "generate it again with --force") from None
+
+    def floats(v):
+        return float(checks.real_number(v, "the value", 0.0, lo_open=True))
+
+    def box_ends(v):
+        return checks.real_array(v, "the box ends", shape=(5,), finite=True)
+
+    s = dict(
+        version=int(version),
+        n=attr("n", lambda v: checks.whole_number(v, "n", 1, N_MAX)),
+        chunk_size=attr("chunk_size", lambda v: checks.whole_number(v, "chunk_size", 1,
+                                                                     MAX_CHUNK_SIZE)),
+        seed=attr("seed", lambda v: checks.seed(v)),
+        sampler=attr("sampler", lambda v: checks.choice(v, "sampler", SAMPLERS)),
+        beta=attr("beta", floats), rtol=attr("rtol", floats), atol=attr("atol", floats),
+    )
+    low, high = attr("box_low", box_ends), attr("box_high", box_ends)
+    s["box"] = attr("box_low", lambda _: Box(low, high))
+    status_names = attr("status_names", _status_names)
+    n, chunk_size = s["n"], s["chunk_size"]
+    n_chunks = -(-n // chunk_size)
     shapes = {"inputs": (n, 5), "outputs": (n, 4), "status": (n,),
               "stance": (n, len(STANCE_COLUMNS)), "chunk_done": (n_chunks,)}
     for name, shape in shapes.items():
-        if name not in f or f[name].shape != shape:
+        try:
+            ok = name in f and f[name].shape == shape
+        except (KeyError, OSError, RuntimeError, ValueError, TypeError):
+            ok = False
+        if not ok:
             raise SurrogateHopError(f"{path} is a damaged dataset: /{name} is missing or "
                                     f"not of shape {shape}; generate it again with --force")
+    raw["status_names"] = status_names
+    return s, raw
+
+
+def _status_names(v):
+    try:
+        names = {int(c): str(name) for c, name in json.loads(v).items()}
+    except (TypeError, ValueError, AttributeError):
+        raise SurrogateHopError(f"{checks.shown(v)} is not a JSON object of status "
+                                "names") from None
+    return names
+
+
+def _read_done(path, f):
+    """/chunk_done as bool; a flag byte other than 0 or 1 reads as not done."""
+    try:
+        raw = f["chunk_done"][:]
+    except (OSError, KeyError, RuntimeError, ValueError) as exc:
+        raise SurrogateHopError(f"{path} is a damaged dataset: /chunk_done cannot be read "
+                                f"({_reason(exc)}); start over with --force") from None
+    return np.asarray(raw, dtype=bool)
 
 
 def _open_for_resume(path, settings):
-    """Open an existing dataset for writing after checking it matches settings.
+    """Open an existing dataset for writing after checking it matches settings
+    and reading back every chunk marked done.
 
-    The checks read the file read-only, so a refused resume leaves it untouched.
+    The checks read the file read-only, so a refused resume leaves it
+    untouched. A chunk that fails its read-back (checksum, status column,
+    outputs against status, inputs against the design) is named on stderr,
+    its flag is cleared, and ``generate`` computes it again.
+
+    Returns
+    -------
+    f : h5py.File, open for writing
+    repaired : list of (int, str)
     """
-    with _open_h5(path, "r") as f:
-        _check_format(path, f)
-        stored = _decode_attrs(f.attrs)
-        for key in _RESUME_KEYS:
-            if key == "box":
-                same = (np.array_equal(stored["box_low"], settings["box"].low)
-                        and np.array_equal(stored["box_high"], settings["box"].high))
-                old = Box(stored["box_low"], stored["box_high"]).to_text()
-                new = settings["box"].to_text()
-            else:
-                old, new = stored[key], settings[key]
-                same = old == new
-            if not same:
-                raise SurrogateHopError(
-                    f"{path} was written with {key}={old}, not {key}={new}; resume with "
-                    "the same options, or use --force to start over")
-        # The design must still come out the same (a different scipy could
-        # draw it differently): regenerate one done chunk and compare.
-        done = np.flatnonzero(f["chunk_done"][:])
-        if len(done):
-            a, b = _chunk_rows(done[0], settings["n"], settings["chunk_size"])
-            U = design(settings["n"], settings["seed"], settings["sampler"], start=a, stop=b)
-            if not np.array_equal(settings["box"].to_inputs(U), f["inputs"][a:b]):
+    n, chunk_size = settings["n"], settings["chunk_size"]
+    try:
+        with _open_h5(path, "r", rdcc_nbytes=0) as f:
+            stored, raw = _stored_settings(path, f)
+            for key in _RESUME_KEYS:
+                if key == "box":
+                    same = stored["box"] == settings["box"]
+                    old = stored["box"].to_text()
+                    new = settings["box"].to_text()
+                else:
+                    old, new = stored[key], settings[key]
+                    same = old == new
+                if not same:
+                    raise SurrogateHopError(
+                        f"{path} was written with {key}={old}, not {key}={new}; resume with "
+                        "the same options, or use --force to start over")
+            done = _read_done(path, f)
+            bad = []
+            readable = []
+            for k in np.flatnonzero(done):
+                a, b = _chunk_rows(k, n, chunk_size)
+                why = _chunk_problem(f, a, b)
+                if why:
+                    bad.append((int(k), why))
+                else:
+                    readable.append(int(k))
+            mismatched = _design_mismatches(f, settings, readable)
+            if readable and len(mismatched) == len(readable):
+                # Every chunk differs: not damage but another design engine.
                 raise SurrogateHopError(
                     f"{path}: this installation draws a different design than the one "
-                    f"that wrote the file (scipy {stored.get('scipy_version')} then, "
+                    f"that wrote the file (scipy {raw.get('scipy_version')} then, "
                     f"{_scipy_version()} now); resume with that scipy or start over with --force")
-    return _open_h5(path, "r+")
+            bad += [(k, "holds inputs that differ from the design") for k in mismatched]
+    except SurrogateHopError:
+        raise
+    except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+        raise SurrogateHopError(f"{path} is a damaged dataset ({_reason(exc)}); start over "
+                                "with --force") from None
+    if stored["version"] < FORMAT_VERSION:
+        # The file grows as its chunks are written (version 1 allocates them
+        # then): check the space for the missing ones.
+        missing = int((~done).sum()) + len(bad)
+        files.ensure_space(path, missing * chunk_size * (8 * 15 + 1), "dataset")
+    f = _open_h5(path, "r+", rdcc_nbytes=0)
+    try:
+        for k, why in sorted(bad):
+            a, b = _chunk_rows(k, n, chunk_size)
+            print(f"surrogate-hop dataset: {path}: chunk {k} (rows {a}-{b - 1}) {why}; "
+                  "computing it again", file=sys.stderr)
+            f["chunk_done"][k] = False
+        if bad:
+            f.attrs["complete"] = False
+            _sync(f)
+    except OSError as exc:
+        _close(f)
+        raise files.write_error(path, exc, "the file is as it was") from None
+    return f, sorted(bad)
+
+
+def _design_mismatches(f, settings, chunks):
+    """The chunks among ``chunks`` whose stored inputs differ from the design."""
+    n, chunk_size = settings["n"], settings["chunk_size"]
+    if not chunks:
+        return []
+    U_all = design(n, settings["seed"], "lhs") if settings["sampler"] == "lhs" else None
+    out = []
+    for k in chunks:
+        a, b = _chunk_rows(k, n, chunk_size)
+        U = U_all[a:b] if U_all is not None else design(n, settings["seed"], "sobol",
+                                                        start=a, stop=b)
+        if not np.array_equal(settings["box"].to_inputs(U), f["inputs"][a:b]):
+            out.append(k)
+    return out
 
 
 def _scipy_version():
@@ -898,19 +1184,38 @@ class Dataset:
 
 
 def _decode_attrs(attrs):
-    """HDF5 attributes -> plain Python values (str, int, float, bool, list)."""
+    """HDF5 attributes -> plain Python values (str, int, float, bool, list).
+
+    An attribute that cannot be read is left out (the checks of
+    ``_stored_settings`` then report it as missing).
+    """
     out = {}
-    for key, v in attrs.items():
+    try:
+        keys = list(attrs.keys())
+    except (OSError, RuntimeError, ValueError, TypeError, KeyError):
+        return out
+    for key in keys:
+        try:
+            v = attrs[key]
+        except (OSError, RuntimeError, ValueError, TypeError, KeyError):
+            continue
         if isinstance(v, bytes):
-            v = v.decode()
+            v = v.decode(errors="replace")
         elif isinstance(v, np.ndarray):
-            v = [x.decode() if isinstance(x, bytes) else x for x in v.tolist()]
+            v = [x.decode(errors="replace") if isinstance(x, bytes) else x for x in v.tolist()]
         elif isinstance(v, np.generic):
             v = v.item()
         out[key] = v
-    if "status_names" in out:
-        out["status_names"] = {int(c): name for c, name in json.loads(out["status_names"]).items()}
     return out
+
+
+_DAMAGE = (OSError, KeyError, RuntimeError, ValueError, TypeError)   # what h5py raises on
+                                                                     # a damaged file
+
+
+def _damaged(path, exc):
+    return SurrogateHopError(f"{path} is a damaged dataset ({_reason(exc)}); generate it "
+                             "again with --force")
 
 
 def read_attrs(path):
@@ -926,18 +1231,28 @@ def read_attrs(path):
     Returns
     -------
     dict
+
+    Raises
+    ------
+    SurrogateHopError
+        Not a dataset file, or one with damaged or missing attributes.
     """
     path = _readable_path(path)
-    with _open_h5(path, "r") as f:
-        _check_format(path, f)
-        return _decode_attrs(f.attrs)
+    try:
+        with _open_h5(path, "r") as f:
+            return _stored_settings(path, f)[1]
+    except SurrogateHopError:
+        raise
+    except _DAMAGE as exc:
+        raise _damaged(path, exc) from None
 
 
 def _readable_path(path):
     try:
         path = Path(os.fspath(path)).expanduser()
     except TypeError:
-        raise SurrogateHopError(f"the dataset path must be a file name, got {path!r}") from None
+        raise SurrogateHopError(f"the dataset path must be a file name, got "
+                                f"{checks.shown(path)}") from None
     if not path.is_file():
         what = "is a folder" if path.is_dir() else "does not exist"
         raise SurrogateHopError(f"dataset {path} {what}; give a file written by "
@@ -946,7 +1261,12 @@ def _readable_path(path):
 
 
 def load(path, *, include_incomplete=False):
-    """Read a dataset file.
+    """Read a dataset file, checking what it holds.
+
+    Every chunk is read through its checksum (files of version 2), and the
+    chunks marked done must hold step codes in /status and finite outputs
+    exactly where the step is ok: a chunk that fails is named in the error,
+    with the command that computes it again.
 
     Parameters
     ----------
@@ -959,20 +1279,67 @@ def load(path, *, include_incomplete=False):
     Returns
     -------
     Dataset
+
+    Raises
+    ------
+    SurrogateHopError
+        Not a dataset file, or a damaged one (the message names the chunk).
     """
+    include_incomplete = checks.flag(include_incomplete, "include_incomplete")
     path = _readable_path(path)
-    with _open_h5(path, "r") as f:
-        _check_format(path, f)
-        attrs = _decode_attrs(f.attrs)
-        n, chunk_size = int(attrs["n"]), int(attrs["chunk_size"])
-        chunk_done = np.asarray(f["chunk_done"][:], dtype=bool)
-        done = _row_mask(chunk_done, n, chunk_size)
-        arrays = {name: f[name][:] for name in ("inputs", "outputs", "status", "stance")}
+    try:
+        with _open_h5(path, "r") as f:
+            settings, attrs = _stored_settings(path, f)
+            n, chunk_size = settings["n"], settings["chunk_size"]
+            chunk_done = _read_done(path, f)
+            arrays = {}
+            for name in _ROW_ARRAYS:
+                try:
+                    arrays[name] = f[name][:]
+                except OSError:
+                    raise _damaged_chunks(path, settings, [
+                        (k, f"of /{name} fails its checksum or cannot be read")
+                        for k in _unreadable_chunks(f, name, n, chunk_size)]) from None
+    except SurrogateHopError:
+        raise
+    except _DAMAGE as exc:
+        raise _damaged(path, exc) from None
+    done = _row_mask(chunk_done, n, chunk_size)
+    status = arrays["status"].astype(np.int64)
+    ok = status == exact.OK
+    wrong = done & (~np.isin(status, list(exact.STATUS))
+                    | (np.isfinite(arrays["outputs"]).all(axis=1) != ok))
+    if wrong.any():
+        ks = np.unique(np.flatnonzero(wrong) // chunk_size)
+        raise _damaged_chunks(path, settings, [
+            (int(k), "is marked done but its status or outputs are not those of computed "
+                     "steps") for k in ks])
     rows = np.arange(n)
     if not include_incomplete:
         arrays = {k: v[done] for k, v in arrays.items()}
         rows = rows[done]
         done = done[done]
-    return Dataset(path=str(path), done=done, rows=rows, attrs=attrs,
-                   box=Box(attrs["box_low"], attrs["box_high"]),
+    return Dataset(path=str(path), done=done, rows=rows, attrs=attrs, box=settings["box"],
                    complete=bool(chunk_done.all()), **arrays)
+
+
+def _unreadable_chunks(f, name, n, chunk_size):
+    """The chunks of /name whose read fails (a checksum, a damaged filter stream)."""
+    out = []
+    for k in range(-(-n // chunk_size)):
+        a, b = _chunk_rows(k, n, chunk_size)
+        try:
+            f[name][a:b]
+        except OSError:
+            out.append(k)
+    return out or [0]
+
+
+def _damaged_chunks(path, settings, chunks):
+    """The error for damaged chunks: the first named, the count, the way out."""
+    k, why = chunks[0]
+    a, b = _chunk_rows(k, settings["n"], settings["chunk_size"])
+    more = f" (and {len(chunks) - 1} more chunk{'s' * (len(chunks) > 2)})" if len(chunks) > 1 else ""
+    return SurrogateHopError(
+        f"{path} is damaged: chunk {k} (rows {a}-{b - 1}) {why}{more}; compute it again "
+        f"with: {_resume_command(path, settings)}")

@@ -156,7 +156,7 @@ def test_design_chunks_are_slices_of_the_whole(sampler):
 def test_design_errors():
     with pytest.raises(SurrogateHopError, match="sampler"):
         dataset.design(10, 0, "grid")
-    with pytest.raises(SurrogateHopError, match="n must be >= 1"):
+    with pytest.raises(SurrogateHopError, match=r"n must be a whole number in \[1, 100000000\], got 0"):
         dataset.design(0, 0)
     with pytest.raises(SurrogateHopError, match="seed"):
         dataset.design(10, -1)
@@ -183,7 +183,7 @@ def test_round_trip_layout_and_attributes(small):
     assert ds.status_counts() == info.status_counts
     a = ds.attrs
     assert a == dataset.read_attrs(path)
-    assert a["format"] == "surrogate-hop-dataset" and a["format_version"] == 1
+    assert a["format"] == "surrogate-hop-dataset" and a["format_version"] == 2
     assert a["complete"] is True
     assert (a["n"], a["seed"], a["sampler"], a["chunk_size"]) == (n, 1, "sobol", 512)
     assert (a["beta"], a["rtol"], a["atol"]) == (40.0, 1e-12, 1e-12)
@@ -200,7 +200,10 @@ def test_round_trip_layout_and_attributes(small):
     with h5py.File(path, "r") as f:
         assert json.loads(f.attrs["status_names"])["0"] == "ok"
         for name in ("inputs", "outputs", "status", "stance"):
-            assert f[name].chunks[0] == 512 and f[name].compression == "gzip"
+            # format 2: a checksum per chunk, no compression, all allocated up front
+            assert f[name].chunks[0] == 512 and f[name].fletcher32
+            assert f[name].compression is None
+            assert f[name].id.get_create_plist().get_alloc_time() == h5py.h5d.ALLOC_TIME_EARLY
         assert f["chunk_done"].shape == (-(-n // 512),)
 
 
@@ -441,9 +444,9 @@ def test_user_errors(tmp_path, small):
         dataset.generate(tmp_path / "no" / "such" / "ds.h5", **SMALL)
     with pytest.raises(SurrogateHopError, match="is a folder"):
         dataset.generate(tmp_path, **SMALL)
-    with pytest.raises(SurrogateHopError, match="n must be >= 1"):
+    with pytest.raises(SurrogateHopError, match=r"n must be a whole number in \[1, 100000000\], got 0"):
         dataset.generate(tmp_path / "a.h5", n=0, progress=False)
-    with pytest.raises(SurrogateHopError, match="chunk_size must be >= 1"):
+    with pytest.raises(SurrogateHopError, match=r"chunk_size must be a whole number in \[1, 16777216\], got 0"):
         dataset.generate(tmp_path / "a.h5", n=10, chunk_size=0, progress=False)
     with pytest.raises(SurrogateHopError, match="whole number"):
         dataset.generate(tmp_path / "a.h5", n=10.5, progress=False)

@@ -396,8 +396,10 @@ def test_bad_files_raise_clear_errors(tmp_path, small):
         del f["coefficients"]
     with pytest.raises(SurrogateHopError, match="damaged"):
         surrogate.load(broken)
-    with pytest.raises(SurrogateHopError, match="not found"):
+    with pytest.raises(SurrogateHopError, match="is a folder"):
         surrogate.load(tmp_path)
+    with pytest.raises(SurrogateHopError, match="not found"):
+        surrogate.load(tmp_path / "missing.h5")
 
 
 def test_bad_rows_raise(shipped):

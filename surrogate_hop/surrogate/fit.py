@@ -13,9 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import checks, exact, files
 from ..dataset import inputs_to_sampling
 from ..errors import SurrogateHopError
-from .model import MARGIN_COLUMNS, N_TARGET, OUTPUT_COLUMNS, SAMPLING_COLUMNS, Box, Surrogate
+from .model import (MARGIN_COLUMNS, MAX_DEGREE, N_TARGET, OUTPUT_COLUMNS, SAMPLING_COLUMNS, Box,
+                    Surrogate)
 
 # Defaults, measured on 1M Sobol samples of the package's box (fit/README.md).
 DEFAULT_CELLS = (5, 5, 3, 3, 2)   # cells along (xd, v_td, theta, Pb, Pt): the error
@@ -56,6 +58,7 @@ TIMING_ROWS = 20000          # rows timed per degree for the per-step cost
 FIGURE_POINTS = 15000        # test rows drawn in the predicted-vs-exact figure
 MAX_FILE_BYTES = 2_000_000   # degrees whose coefficients would not fit are not tried:
                              # the shipped file stays small, and its evaluation fast
+MAX_CELLS = 12               # most cells along one input
 
 
 def stance_targets(stance):
@@ -103,29 +106,53 @@ def parse_cells(cells):
         return tuple(DEFAULT_CELLS)
     if isinstance(cells, str):
         d = {}
-        for part in cells.replace(" ", "").split(","):
-            if not part:
-                continue
+        parts = [p for p in cells.replace(" ", "").split(",") if p]
+        if not parts:
+            # "--cells=" used to fall back to the defaults silently
+            raise SurrogateHopError(f"cells: empty {cells!r}; give name=count pairs like "
+                                    "'xd=3,v_td=3,theta=2,Pb=2,Pt=2', or leave the option out "
+                                    "for the default")
+        for part in parts:
             name, sep, val = part.partition("=")
             if not sep:
                 raise SurrogateHopError(f"cells: expected name=count pairs like "
                                         f"'xd=3,v_td=3', got {part!r}")
+            if name in d:
+                raise SurrogateHopError(f"cells: {name} is given twice")
             try:
                 d[name] = int(val)
             except ValueError:
-                raise SurrogateHopError(f"cells: {name} needs an integer count, got {val!r}") from None
+                raise SurrogateHopError(f"cells: {name} needs an integer count in "
+                                        f"1..{MAX_CELLS}, got {val!r}") from None
         cells = d
     if isinstance(cells, dict):
         unknown = set(cells) - set(SAMPLING_COLUMNS)
         if unknown:
-            raise SurrogateHopError(f"cells: unknown input(s) {sorted(unknown)}; "
+            raise SurrogateHopError(f"cells: unknown input(s) {sorted(map(str, unknown))}; "
                                     f"use {', '.join(SAMPLING_COLUMNS)}")
-        cells = tuple(int(cells.get(name, DEFAULT_CELLS[j]))
-                      for j, name in enumerate(SAMPLING_COLUMNS))
-    cells = tuple(int(c) for c in cells)
-    if len(cells) != 5 or min(cells) < 1 or max(cells) > 12:
-        raise SurrogateHopError(f"cells: need 5 counts in 1..12 for {SAMPLING_COLUMNS}, got {cells}")
-    return cells
+        cells = tuple(cells.get(name, DEFAULT_CELLS[j]) for j, name in enumerate(SAMPLING_COLUMNS))
+    try:
+        cells = tuple(cells)
+    except TypeError:
+        raise SurrogateHopError(f"cells: need 5 counts for {SAMPLING_COLUMNS}, got "
+                                f"{checks.shown(cells)}") from None
+    if len(cells) != 5:
+        raise SurrogateHopError(f"cells: need 5 counts in 1..{MAX_CELLS} for "
+                                f"{SAMPLING_COLUMNS}, got {checks.shown(cells)}")
+    return tuple(checks.whole_number(c, f"cells of {name}", 1, MAX_CELLS)
+                 for c, name in zip(cells, SAMPLING_COLUMNS))
+
+
+def parse_degrees(degrees):
+    """Polynomial degrees to try: a non-empty sequence of whole numbers in
+    1..MAX_DEGREE, sorted and without repeats."""
+    if isinstance(degrees, (str, bytes)) or not hasattr(degrees, "__iter__"):
+        raise SurrogateHopError(f"degrees must be a sequence of whole numbers in "
+                                f"1..{MAX_DEGREE}, got {checks.shown(degrees)}")
+    out = tuple(sorted({checks.whole_number(d, "degree", 1, MAX_DEGREE) for d in degrees}))
+    if not out:
+        raise SurrogateHopError(f"degrees: give at least one degree in 1..{MAX_DEGREE}")
+    return out
 
 
 # ---------------------------------------------------------------------------
@@ -523,20 +550,26 @@ def fit_arrays(inputs, outputs, status, stance, *, box_low, box_high, beta,
     FitResult
     """
     t_start = time.perf_counter()
-    inputs = np.ascontiguousarray(inputs, dtype=np.float64)
-    outputs = np.asarray(outputs, dtype=np.float64)
-    status = np.asarray(status).astype(np.int64)
-    stance = np.asarray(stance, dtype=np.float64)
-    n = inputs.shape[0]
+    inputs = checks.real_array(inputs, "inputs")
+    outputs = checks.real_array(outputs, "outputs")
+    status = checks.real_array(status, "status")
+    stance = checks.real_array(stance, "stance")
+    n = inputs.shape[0] if inputs.ndim else 0
     if inputs.ndim != 2 or inputs.shape[1] != 5 or outputs.shape != (n, 4) \
             or status.shape != (n,) or stance.ndim != 2 or stance.shape[0] != n \
             or stance.shape[1] < 4:
         raise SurrogateHopError(
             f"fit needs inputs (n, 5), outputs (n, 4), status (n,) and stance (n, 6); got "
             f"{inputs.shape}, {outputs.shape}, {status.shape}, {stance.shape}")
-    degrees = tuple(sorted({int(d) for d in degrees}))
-    if not degrees or min(degrees) < 1 or max(degrees) > 8:
-        raise SurrogateHopError(f"degrees must lie in 1..8, got {degrees}")
+    if not np.all(np.isin(status, list(exact.STATUS))):
+        raise SurrogateHopError("status must hold exact.STATUS codes (0 = ok); got "
+                                f"{checks.shown(np.unique(status[~np.isin(status, list(exact.STATUS))]).tolist())}")
+    status = status.astype(np.int64)
+    if not np.isfinite(inputs).all():
+        raise SurrogateHopError("inputs must be finite (a damaged dataset?)")
+    degrees = parse_degrees(degrees)
+    seed = checks.seed(seed, "seed of the split")
+    beta = checks.real_number(beta, "beta", *exact.BETA_RANGE)
     cells = parse_cells(cells)
     if grading is not None:
         grading = tuple(float(g) for g in grading)
@@ -666,14 +699,32 @@ def fit_dataset(dataset_path, out_path, *, degrees=DEFAULT_DEGREES, cells=None, 
     Returns
     -------
     FitReport
+
+    Raises
+    ------
+    SurrogateHopError
+        Bad options, an output that cannot be written (checked before the
+        fit: the folder, a trial file in it, an existing file without
+        ``force``, the dataset itself), a dataset that is missing,
+        incomplete or damaged, or a failed write (the old file is kept).
     """
-    out_path = os.fspath(out_path)
-    if os.path.exists(out_path) and not force:
-        raise SurrogateHopError(f"{out_path} exists; pass --force to overwrite it")
-    out_dir = os.path.dirname(os.path.abspath(out_path))
-    if not os.path.isdir(out_dir):
-        raise SurrogateHopError(f"folder {out_dir} for the surrogate does not exist")
-    data = read_dataset(dataset_path)
+    from .. import dataset as _dataset
+
+    force = checks.flag(force, "force")
+    progress = checks.flag(progress, "progress")
+    degrees = parse_degrees(degrees)
+    cells = parse_cells(cells)
+    seed = checks.seed(seed, "seed of the split")
+    # Every output checked before the work (the fit takes minutes).
+    src = _dataset._readable_path(dataset_path)
+    out = files.output_file(out_path, "surrogate", force=force)
+    if out.exists() and os.path.samefile(out, src):
+        raise SurrogateHopError(f"the surrogate {out} would overwrite the dataset it is "
+                                "fitted to; choose another output path")
+    out_path = os.fspath(out)
+    out_dir = os.fspath(out.parent.resolve())
+    fig_dir = os.fspath(files.output_folder(figures_dir, "figures")) if figures_dir else out_dir
+    data = read_dataset(src)
     attrs = data["attrs"]
     result = fit_arrays(data["inputs"], data["outputs"], data["status"], data["stance"],
                         box_low=np.asarray(attrs["box_low"], dtype=np.float64),
@@ -683,7 +734,6 @@ def fit_dataset(dataset_path, out_path, *, degrees=DEFAULT_DEGREES, cells=None, 
     report = result.report
     model = result.surrogate
     report.out_path = out_path
-    fig_dir = os.fspath(figures_dir) if figures_dir else out_dir
     stem = os.path.splitext(os.path.basename(out_path))[0]
     report.figures = write_figures(result, data, fig_dir, stem)
     model.metrics["table"] = report.table()   # as printed, with the files written
@@ -699,7 +749,10 @@ def write_figures(result, data, folder, stem):
     """
     from matplotlib.figure import Figure
 
-    os.makedirs(folder, exist_ok=True)
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as exc:
+        raise files.write_error(folder, exc, "no figure was written") from None
     report, model = result.report, result.surrogate
     te = result.split[2]
     te = te[np.asarray(data["status"])[te] == 0]
@@ -730,7 +783,7 @@ def write_figures(result, data, folder, stem):
                  f"{te.size} held-out steps the exact map completes (random subset)")
     fig.tight_layout()
     p = os.path.join(folder, f"{stem}_predicted_vs_exact.png")
-    fig.savefig(p, dpi=80)
+    _save_figure(fig, p, dpi=80)
     paths.append(p)
 
     fig = Figure(figsize=(6, 4))
@@ -747,6 +800,15 @@ def write_figures(result, data, folder, stem):
     ax.set_title(f"cells {report.cells}")
     fig.tight_layout()
     p = os.path.join(folder, f"{stem}_error_vs_degree.png")
-    fig.savefig(p, dpi=110)
+    _save_figure(fig, p, dpi=110)
     paths.append(p)
     return paths
+
+
+def _save_figure(fig, path, **kwargs):
+    """A figure drawn in memory and written whole (files.write_bytes_atomic)."""
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", **kwargs)
+    files.write_bytes_atomic(path, buffer.getvalue(), "figure")

@@ -51,6 +51,7 @@ from importlib import resources
 import numpy as np
 from numba import njit, prange
 
+from .. import checks, files
 from .. import dataset as _dataset
 from .. import exact
 from ..errors import SurrogateHopError
@@ -64,6 +65,7 @@ TARGET_COLUMNS = ("q_takeoff", "xd_takeoff", "yd_takeoff", "delta")
 MARGIN_COLUMNS = ("xd_takeoff", "yd_takeoff", "ld_takeoff")
 N_IN, N_OUT, N_TARGET, N_MARGIN = 5, 4, 4, 3
 DEFAULT_RESOURCE = "default_surrogate.h5"   # in surrogate_hop/data
+MAX_DEGREE = 8          # highest polynomial degree a surrogate file may hold
 V_FLOOR = 0.01          # below this touchdown speed (half the sampled minimum) v_td
                         # continues linearly in the drop y_rel - cos(theta), so the
                         # surrogate stays finite and C^1 where sqrt has its corner
@@ -623,9 +625,22 @@ class Surrogate:
 
     def __init__(self, coefficients, exponents, edges, blend, beta, margins,
                  metrics=None, validity=None, attrs=None, path=None):
-        coefficients = np.ascontiguousarray(coefficients, dtype=np.float64)
+        # Finite numbers everywhere: a NaN coefficient would make every
+        # prediction of its cell NaN, which the planner could only report as
+        # "non-finite values at the start point".
+        coefficients = checks.real_array(coefficients, "corrupt surrogate: coefficients",
+                                         finite=True)
+        exponents = checks.real_array(exponents, "corrupt surrogate: exponents", finite=True)
+        if np.any(exponents != np.round(exponents)) or np.any(exponents < 0) \
+                or (exponents.size and exponents.sum(axis=-1).max() > MAX_DEGREE):
+            raise SurrogateHopError(f"corrupt surrogate: exponents must be whole numbers >= 0 "
+                                    f"of total degree <= {MAX_DEGREE}")
         exponents = np.ascontiguousarray(exponents, dtype=np.int64)
-        edges = [np.asarray(e, dtype=np.float64).reshape(-1) for e in edges]
+        try:
+            edges = [checks.real_array(e, "corrupt surrogate: cell faces",
+                                       finite=True).reshape(-1) for e in edges]
+        except TypeError:
+            raise SurrogateHopError("corrupt surrogate: need cell faces along 5 inputs") from None
         if len(edges) != 5 or any(e.size < 2 or np.any(np.diff(e) <= 0) for e in edges):
             raise SurrogateHopError("corrupt surrogate: need increasing cell faces along 5 inputs")
         cells = tuple(e.size - 1 for e in edges)
@@ -640,15 +655,20 @@ class Surrogate:
         self.degree = int(exponents.sum(axis=1).max())
         self.cells = cells
         self.edges = edges
-        blend = [np.asarray(b, dtype=np.float64).reshape(-1).copy() for b in blend]
+        try:
+            blend = [checks.real_array(b, "corrupt surrogate: blending half-widths")
+                     .reshape(-1).copy() for b in blend]
+        except TypeError:
+            raise SurrogateHopError("corrupt surrogate: need blending half-widths along 5 "
+                                    "inputs") from None
         if len(blend) != 5 or any(b.shape != e.shape for b, e in zip(blend, edges)):
             raise SurrogateHopError("corrupt surrogate: need a blending half-width for every "
                                     "cell face")
         for b in blend:
             b[0] = b[-1] = 0.0
         self.blend = blend
-        self.beta = float(beta)
-        self.margins = np.array(margins, dtype=np.float64).reshape(3)
+        self.beta = checks.real_number(beta, "surrogate beta", *exact.BETA_RANGE)
+        self.margins = checks.real_array(margins, "surrogate margins", shape=(3,), finite=True)
         self.domain = Box(np.array([e[0] for e in edges]), np.array([e[-1] for e in edges]))
         self.metrics = dict(metrics or {})
         self.validity = dict(validity or {})
@@ -829,12 +849,20 @@ class Surrogate:
 
     # -- files ---------------------------------------------------------------
     def save(self, path, force=False):
-        """Write the surrogate to an HDF5 file; refuses to overwrite without ``force``."""
+        """Write the surrogate to an HDF5 file; refuses to overwrite without ``force``.
+
+        The file is built in memory and written whole (``files.write_bytes_atomic``:
+        a temporary file, synced, renamed into place) under the output's lock:
+        a reader sees the old file or the new one, and a failed write (a full
+        disk) leaves the old file and no part of the new one.
+        """
+        import io
+
         import h5py
 
-        path = os.fspath(path)
-        if os.path.exists(path) and not force:
-            raise SurrogateHopError(f"{path} exists; pass force=True (--force) to overwrite it")
+        force = checks.flag(force, "force")
+        path = os.fspath(files.output_file(path, "surrogate", force=force,
+                                           flag="force=True (--force)"))
         k_max = max(self.cells)
         edges = np.full((5, k_max + 1), np.nan)   # NaN padding where a coordinate has
         blend = np.full((5, k_max + 1), np.nan)   # fewer cells than k_max
@@ -845,8 +873,8 @@ class Surrogate:
             blend[j, :e.size] = self.blend[j]
             center[j, :e.size - 1] = 0.5 * (e[1:] + e[:-1])
             half[j, :e.size - 1] = 0.5 * (e[1:] - e[:-1])
-        tmp = path + ".tmp"
-        with h5py.File(tmp, "w") as f:
+        buffer = io.BytesIO()
+        with h5py.File(buffer, "w") as f:
             f.attrs["format"] = FORMAT
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["degree"] = self.degree
@@ -867,7 +895,7 @@ class Surrogate:
                 "(Pt - Pb) delta - xd_to^2/2, E = (Pb + Pt) delta + beta delta^2.")
             from .. import __version__
             f.attrs["package_version"] = __version__
-            opts = dict(compression="gzip", compression_opts=9, shuffle=True)
+            opts = dict(compression="gzip", compression_opts=9, shuffle=True, fletcher32=True)
             f.create_dataset("coefficients", data=self.coefficients, **opts)
             f.create_dataset("exponents", data=self.exponents.astype(np.int8))
             f.create_dataset("cell_edges", data=edges)
@@ -891,7 +919,8 @@ class Surrogate:
                     a.attrs[k] = val
                 except TypeError:
                     a.attrs[k] = str(val)
-        os.replace(tmp, path)
+        with files.OutputLock(path, "surrogate"):
+            files.write_bytes_atomic(path, buffer.getvalue(), "surrogate")
         self.path = path
         return path
 
@@ -955,43 +984,70 @@ def load(path=None):
                     f"the shipped surrogate {p} is missing; reinstall the package or fit one "
                     "with 'surrogate-hop fit' (see fit/README.md) and pass its path")
             return _load_file(os.fspath(p), h5py)
-    path = os.fspath(path)
+    try:
+        path = os.fspath(path)
+    except TypeError:
+        raise SurrogateHopError(f"the surrogate path must be a file name, got "
+                                f"{checks.shown(path)}") from None
+    if os.path.isdir(path):
+        raise SurrogateHopError(f"surrogate file {path} is a folder; give a file written by "
+                                "'surrogate-hop fit'")
     if not os.path.isfile(path):
         raise SurrogateHopError(f"surrogate file {path} not found")
     return _load_file(path, h5py)
 
 
 def _load_file(path, h5py):
+    if not h5py.is_hdf5(path):
+        raise SurrogateHopError(f"{path} is not an HDF5 file; expected a surrogate written "
+                                "by 'surrogate-hop fit'")
     try:
         f = h5py.File(path, "r")
+    except BlockingIOError:
+        raise SurrogateHopError(f"{path} is open for writing in another process; wait for "
+                                "it to finish") from None
     except OSError as exc:
-        raise SurrogateHopError(f"{path} is not an HDF5 file ({exc}); expected a surrogate "
-                                "written by 'surrogate-hop fit'") from None
-    with f:
-        fmt = _plain(f.attrs.get("format", None))
-        if fmt != FORMAT:
-            raise SurrogateHopError(
-                f"{path} is not a surrogate file (format attribute {fmt!r}, expected "
-                f"{FORMAT!r}); a dataset is fitted with 'surrogate-hop fit'")
-        version = int(f.attrs.get("format_version", -1))
-        if version != FORMAT_VERSION:
-            raise SurrogateHopError(f"{path} has surrogate format version {version}; this "
-                                    f"package reads version {FORMAT_VERSION}: refit it")
-        try:
-            coefficients = f["coefficients"][()]
-            exponents = f["exponents"][()].astype(np.int64)
-            raw_edges = f["cell_edges"][()]
-            cells = [int(c) for c in f.attrs["cells"]]
-            edges = [raw_edges[j, :cells[j] + 1] for j in range(5)]
-            raw_blend = f["blend_half_width"][()]
-            blend = [raw_blend[j, :cells[j] + 1] for j in range(5)]
-            beta = float(f.attrs["beta"])
-            validity = _read_dict(f["validity"])
-            margins = np.asarray(validity.pop("margins"), dtype=np.float64)
-            validity.pop("margin_columns", None)
-            metrics = _read_dict(f["metrics"])
-            attrs = {k: _plain(v) for k, v in f["dataset_attrs"].attrs.items()}
-        except (KeyError, IndexError, ValueError) as exc:
-            raise SurrogateHopError(f"{path} is a damaged surrogate file ({exc}); refit it") from None
+        raise SurrogateHopError(f"{path} cannot be opened as HDF5 ({_dataset._reason(exc)}); "
+                                "the file is damaged: refit it or fetch it again") from None
+    try:
+        return _read_surrogate(path, f)
+    except SurrogateHopError as exc:
+        if str(exc).startswith(path):
+            raise
+        raise SurrogateHopError(f"{path} is a damaged surrogate file ({exc}); refit it") from None
+    except (OSError, KeyError, IndexError, ValueError, TypeError, RuntimeError,
+            AttributeError) as exc:
+        raise SurrogateHopError(f"{path} is a damaged surrogate file "
+                                f"({_dataset._reason(exc)}); refit it") from None
+    finally:
+        f.close()
+
+
+def _read_surrogate(path, f):
+    """The surrogate held by an open file (``load``'s checks)."""
+    fmt = _plain(f.attrs.get("format", None))
+    if fmt != FORMAT:
+        raise SurrogateHopError(
+            f"{path} is not a surrogate file (format attribute {fmt!r}, expected "
+            f"{FORMAT!r}); a dataset is fitted with 'surrogate-hop fit'")
+    version = int(f.attrs.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        raise SurrogateHopError(f"{path} has surrogate format version {version}; this "
+                                f"package reads version {FORMAT_VERSION}: refit it")
+    coefficients = f["coefficients"][()]
+    exponents = f["exponents"][()]
+    raw_edges = f["cell_edges"][()]
+    cells = [checks.whole_number(c, "cells", 1, 64) for c in f.attrs["cells"]]
+    if len(cells) != 5:
+        raise SurrogateHopError(f"cells: need 5 counts, got {len(cells)}")
+    edges = [raw_edges[j, :cells[j] + 1] for j in range(5)]
+    raw_blend = f["blend_half_width"][()]
+    blend = [raw_blend[j, :cells[j] + 1] for j in range(5)]
+    beta = f.attrs["beta"]
+    validity = _read_dict(f["validity"])
+    margins = validity.pop("margins")
+    validity.pop("margin_columns", None)
+    metrics = _read_dict(f["metrics"])
+    attrs = {k: _plain(v) for k, v in f["dataset_attrs"].attrs.items()}
     return Surrogate(coefficients, exponents, edges, blend, beta, margins,
                      metrics=metrics, validity=validity, attrs=attrs, path=path)

@@ -102,10 +102,53 @@ def _cmd_run(args):
     return 0 if result.success else 1
 
 
+def _user_errors(cmd):
+    """A subcommand whose operating-system and memory errors are one-line errors
+    too (SurrogateHopError, which ``main`` prints), not tracebacks."""
+    import functools
+
+    @functools.wraps(cmd)
+    def wrapped(args):
+        try:
+            return cmd(args)
+        except SurrogateHopError:
+            raise
+        except OSError as exc:
+            from .files import write_error
+            raise write_error(getattr(exc, "filename", None) or "a file", exc) from None
+        except MemoryError:
+            raise SurrogateHopError("out of memory; use smaller options (-n, --terrains)") from None
+    return wrapped
+
+
+def _one_line_errors(parser):
+    """argparse's errors on one line, like every other error of the command
+    (no usage block; --help has it), unknown options included (which argparse
+    would leave to the top-level parser)."""
+    def error(message):
+        parser.exit(EXIT_USAGE, f"{parser.prog}: error: {message} (see '{parser.prog} "
+                                "--help')\n")
+
+    parse_known_args = parser.parse_known_args
+
+    def parse_all_args(args=None, namespace=None):
+        # everything after the subcommand's name is the subcommand's to parse
+        namespace, extras = parse_known_args(args, namespace)
+        if extras:
+            error(f"unrecognized arguments: {' '.join(extras)}")
+        return namespace, extras
+
+    parser.error = error
+    parser.parse_known_args = parse_all_args
+    return parser
+
+
+@_user_errors
 def _cmd_dataset(args):
     from . import dataset
 
-    box = dataset.parse_box(args.box) if args.box else None
+    # "--box=" is an empty box (an error), not the default
+    box = dataset.parse_box(args.box) if args.box is not None else None
     info = dataset.generate(
         args.out, n=args.n, seed=args.seed, sampler=args.sampler, box=box,
         beta=args.beta, rtol=args.rtol, atol=args.atol, chunk_size=args.chunk,
@@ -114,6 +157,7 @@ def _cmd_dataset(args):
     return 0
 
 
+@_user_errors
 def _cmd_fit(args):
     from . import surrogate
 
@@ -125,19 +169,24 @@ def _cmd_fit(args):
     return 0
 
 
+@_user_errors
 def _cmd_compare(args):
-    import json
     import os
 
-    from . import compare
+    from . import compare, files
 
     try:
         terrains = [(kind, int(seed)) for kind, seed in (t.split(":") for t in args.terrains)]
     except ValueError:
-        raise SurrogateHopError("terrains are kind:seed, e.g. stones:0 stairs:1") from None
-    # before any work: the step-map table alone takes seconds
+        raise SurrogateHopError("terrains are kind:seed with a whole-number seed, e.g. "
+                                "stones:0 stairs:1") from None
+    # before any work: the step-map table alone takes seconds, the runs minutes
     terrains, replans = compare.check_arguments(terrains, args.scipy_replans)
-    os.makedirs(args.out, exist_ok=True)
+    out = files.output_folder(args.out, "compare output")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise files.write_error(out, exc) from None
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -162,13 +211,8 @@ def _cmd_compare(args):
             bar.close()
     text = compare.format_tables(result)
     print(text)
-    paths = [os.path.join(args.out, name) for name in ("compare.json", "compare.md")]
-    with open(paths[0], "w") as fh:
-        json.dump(result, fh, indent=1)
-    with open(paths[1], "w") as fh:
-        fh.write(text + "\n")
-    fig = compare.figure(result, os.path.join(args.out, "compare.png"))
-    print(f"\nwrote {', '.join(paths + [fig])}")
+    paths = compare.write_outputs(result, text, out)
+    print(f"\nwrote {', '.join(map(str, paths))}")
     return 0
 
 
@@ -256,9 +300,12 @@ def build_parser():
     p.add_argument("--rtol", type=float, default=1e-12, help="DOP853 rtol (default 1e-12)")
     p.add_argument("--atol", type=float, default=1e-12, help="DOP853 atol (default 1e-12)")
     p.add_argument("--chunk", type=int, default=8192, help="rows per chunk (default 8192)")
-    p.add_argument("--resume", action="store_true", help="complete an interrupted file")
-    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    p.add_argument("--resume", action="store_true", help="complete an interrupted file (chunks "
+                   "that fail their checksum are computed again)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file (refused "
+                   "while another process writes it)")
     _add_common(p)
+    _one_line_errors(p)
     p.set_defaults(func=_cmd_dataset)
 
     p = sub.add_parser(
@@ -276,6 +323,7 @@ def build_parser():
     p.add_argument("--figures", help="folder for the accuracy figures (default: beside the output)")
     p.add_argument("--force", action="store_true", help="overwrite an existing surrogate file")
     _add_common(p)
+    _one_line_errors(p)
     p.set_defaults(func=_cmd_fit)
     p = sub.add_parser(
         "compare", help="accuracy against speed: exact map, surrogates, planners",
@@ -293,6 +341,7 @@ def build_parser():
                    help="plain-scipy replans to time, each several seconds (default 2; 0 skips)")
     p.add_argument("--out", default="compare", help="output folder (default ./compare)")
     _add_common(p)
+    _one_line_errors(p)
     p.set_defaults(func=_cmd_compare)
     return parser
 

@@ -11,11 +11,14 @@
    scipy.optimize.minimize(SLSQP) on the same NLP, with the step map
    integrated by solve_ivp and differentiated by finite differences.
 """
+import json
+import math
+import os
 import time
 
 import numpy as np
 
-from . import dataset, exact, surrogate
+from . import checks, dataset, exact, files, surrogate
 from .errors import SurrogateHopError
 from .exact import reference
 from .planner import make_model, run, warm_up
@@ -32,6 +35,8 @@ FIT_POINTS = 2 ** 17           # exact steps behind the low-degree comparison fi
 DEFAULT_TERRAINS = tuple((kind, seed) for kind in ("stones", "stairs", "mixed")
                          for seed in (0, 1, 2))
 SCIPY_REPLANS = 2              # plain-scipy replans timed (each takes seconds)
+TERRAINS_MAX = 500             # most terrains for the whole runs (each ~2 x 3 s)
+SCIPY_REPLANS_MAX = 50         # most plain-scipy replans (each several seconds)
 
 
 class ReferenceModel(ExactModel):
@@ -236,22 +241,27 @@ def check_arguments(terrains, scipy_replan_count):
     SurrogateHopError otherwise (``compare``'s check, which the command
     line calls before any work)."""
     pairs = []
+    if isinstance(terrains, (str, bytes)) or not hasattr(terrains, "__iter__"):
+        raise SurrogateHopError(f"terrains must be a list of (kind, seed) pairs, got "
+                                f"{checks.shown(terrains)}")
     for pair in terrains:
         try:
             kind, seed = pair
-            seed = int(seed)
         except (TypeError, ValueError):
             raise SurrogateHopError(
-                f"terrains are (kind, seed) pairs, e.g. ('stones', 0); got {pair!r}") from None
-        Terrain.generate(kind, seed=seed)   # an unknown kind or bad seed says so here
+                f"terrains are (kind, seed) pairs, e.g. ('stones', 0); got "
+                f"{checks.shown(pair)}") from None
+        seed = checks.seed(seed, f"the seed of terrain {checks.shown(kind)}")
+        Terrain.generate(kind, seed=seed)   # an unknown kind says so here
         pairs.append((kind, seed))
+        if len(pairs) > TERRAINS_MAX:
+            raise SurrogateHopError(f"compare takes at most {TERRAINS_MAX} terrains (each is "
+                                    "run by both planners); split the comparison")
     if not pairs:
         raise SurrogateHopError("compare needs at least one terrain for its whole runs")
-    if isinstance(scipy_replan_count, bool) or not isinstance(scipy_replan_count, (int, np.integer)) \
-            or scipy_replan_count < 0:
-        raise SurrogateHopError(f"the plain-scipy replan count must be a whole number >= 0, "
-                                f"got {scipy_replan_count!r}")
-    return pairs, int(scipy_replan_count)
+    count = checks.whole_number(scipy_replan_count, "the plain-scipy replan count", 0,
+                                SCIPY_REPLANS_MAX, hint="each replan takes several seconds")
+    return pairs, count
 
 
 def task_count(terrains, scipy_replan_count):
@@ -320,12 +330,38 @@ def format_tables(result):
     return "\n".join(out)
 
 
+def _plain_json(v):
+    """JSON-safe copy: NaN and infinities become null (strict JSON has neither),
+    numpy scalars and arrays plain Python."""
+    if isinstance(v, dict):
+        return {str(k): _plain_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_plain_json(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def write_outputs(result, text, folder):
+    """compare.json (strict JSON), compare.md and compare.png in ``folder``, each
+    written whole (``files.write_bytes_atomic``); returns their paths."""
+    paths = [os.path.join(folder, name) for name in ("compare.json", "compare.md")]
+    files.write_bytes_atomic(paths[0], json.dumps(_plain_json(result), indent=1,
+                                                  allow_nan=False).encode(), "compare JSON")
+    files.write_bytes_atomic(paths[1], (text + "\n").encode(), "compare table")
+    return paths + [figure(result, os.path.join(folder, "compare.png"))]
+
+
 def figure(result, path):
-    """Error (p99 of dx) against time per step, one point per method."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 4))
+    """Error (p99 of dx) against time per step, one point per method; the PNG
+    is drawn in memory and written whole."""
+    import io
+
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     for r in result["step_map"]:
         err = max(r["p99"][0], 1e-16)
         ax.loglog(1e6 * r["time_per_step_s"], err, "o")
@@ -334,6 +370,7 @@ def figure(result, path):
     ax.set_xlabel("time per step [us]")
     ax.set_ylabel("p99 |dx error| (exact = 1e-16 floor)")
     ax.set_title("step map: accuracy against speed")
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
+    files.write_bytes_atomic(path, buffer.getvalue(), "compare figure")
     return path

@@ -679,6 +679,8 @@ def _chunk_problem(f, a, b, rows=None):
     try:
         got = {name: f[name][a:b] for name in _ROW_ARRAYS}
     except (OSError, KeyError, ValueError, RuntimeError) as exc:
+        if "filter" in str(exc):    # HDF5's words for a failed fletcher32 (or gzip) check
+            return "fails its checksum"
         return f"cannot be read back ({_reason(exc)})"
     if rows is not None:
         for name in _ROW_ARRAYS:
@@ -1308,12 +1310,13 @@ def load(path, *, include_incomplete=False):
     status = arrays["status"].astype(np.int64)
     ok = status == exact.OK
     wrong = done & (~np.isin(status, list(exact.STATUS))
-                    | (np.isfinite(arrays["outputs"]).all(axis=1) != ok))
+                    | (np.isfinite(arrays["outputs"]).all(axis=1) != ok)
+                    | ~np.isfinite(arrays["inputs"]).all(axis=1))
     if wrong.any():
         ks = np.unique(np.flatnonzero(wrong) // chunk_size)
         raise _damaged_chunks(path, settings, [
-            (int(k), "is marked done but its status or outputs are not those of computed "
-                     "steps") for k in ks])
+            (int(k), "is marked done but its inputs, status or outputs are not those of "
+                     "computed steps") for k in ks])
     rows = np.arange(n)
     if not include_incomplete:
         arrays = {k: v[done] for k, v in arrays.items()}

@@ -60,7 +60,6 @@ import errno
 import json
 import math
 import os
-import re
 import signal
 import sys
 import tempfile
@@ -618,7 +617,10 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
             _sync(f)
             rows_done = _row_mask(done, n, chunk_size)
             counts = _status_counts(f["status"][:], rows_done)
-        except (OSError, _WriteCheckFailed) as exc:
+        except SurrogateHopError:
+            raise
+        except (OSError, ValueError, RuntimeError, _WriteCheckFailed) as exc:
+            # h5py raises any of the three for a failed write (a full disk ...)
             raise _write_failure(shown, settings, exc, k, done) from None
         finally:
             if bar is not None:
@@ -698,18 +700,7 @@ def _chunk_problem(f, a, b, rows=None):
     return None
 
 
-_HDF5_REASON = re.compile(r"error message = '([^']*)'")
-
-
-def _reason(exc):
-    """The operating system's words for a failed write or read, briefly."""
-    if getattr(exc, "strerror", None):
-        return exc.strerror
-    text = str(exc)
-    m = _HDF5_REASON.search(text)
-    if m:
-        return m.group(1)
-    return text.splitlines()[0][:200] if text else type(exc).__name__
+_reason = files.reason
 
 
 def _write_failure(path, settings, exc, k, done):
@@ -721,9 +712,6 @@ def _write_failure(path, settings, exc, k, done):
         where = f" at chunk {int(k)} (rows {a}-{b - 1})"
     held = int(_row_mask(done, n, chunk_size).sum())
     reason = _reason(exc)
-    if getattr(exc, "errno", None) in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) \
-            or "space" in reason.lower():
-        reason += " (the disk or a quota is full, or a file-size limit is reached)"
     return SurrogateHopError(
         f"writing {path} failed{where}: {reason}; the file is marked incomplete and holds "
         f"{held} of {n} rows, each checked; fix the cause, then continue it with: "
@@ -846,10 +834,13 @@ def _open_h5(path, mode, **kwargs):
                                 "'surrogate-hop dataset' writing it?); wait for it to "
                                 "finish or stop it") from None
     except OSError as exc:
-        if mode != "w":
-            raise SurrogateHopError(f"cannot open {path} as HDF5 ({_reason(exc)}); the file "
-                                    "is damaged: start over with --force") from None
-        raise
+        if mode == "w":
+            raise
+        if files.errno_of(exc) in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise SurrogateHopError(f"cannot open {path} ({_reason(exc)}); check its "
+                                    "permissions or choose another path") from None
+        raise SurrogateHopError(f"cannot open {path} as HDF5 ({_reason(exc)}); the file "
+                                "is damaged: start over with --force") from None
 
 
 def _create(path, settings):
@@ -910,7 +901,11 @@ def _create(path, settings):
         os.replace(tmp, path)
         tmp = None
         files.fsync_folder(path.parent)
-    except OSError as exc:
+    except SurrogateHopError:
+        if f is not None:
+            _close(f)
+        raise
+    except (OSError, ValueError, RuntimeError) as exc:   # h5py's errors of a failed write
         if f is not None:
             _close(f)
         raise files.write_error(path, exc, "nothing was computed; an existing file is "
@@ -1082,7 +1077,7 @@ def _open_for_resume(path, settings):
         if bad:
             f.attrs["complete"] = False
             _sync(f)
-    except OSError as exc:
+    except (OSError, ValueError, RuntimeError) as exc:
         _close(f)
         raise files.write_error(path, exc, "the file is as it was") from None
     return f, sorted(bad)

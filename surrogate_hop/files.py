@@ -21,13 +21,15 @@ Write errors become one :class:`SurrogateHopError` line (:func:`write_error`).
 import contextlib
 import errno
 import os
+import re
 import tempfile
 from pathlib import Path
 
 from .errors import SurrogateHopError
 
 __all__ = ["OutputLock", "output_file", "output_folder", "probe_folder",
-           "write_bytes_atomic", "ensure_space", "write_error", "fsync_folder"]
+           "write_bytes_atomic", "ensure_space", "write_error", "fsync_folder", "reason",
+           "errno_of", "FULL_ERRNOS"]
 
 LOCK_SUFFIX = ".lock"
 TEMP_PREFIX = ".surrogate-hop-tmp-"   # temporary files beside an output
@@ -41,12 +43,40 @@ def _as_path(path, what):
         raise SurrogateHopError(f"the {what} path must be a file name, got {path!r}") from None
 
 
+FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)   # a full disk, quota or size limit
+_HDF5_MESSAGE = re.compile(r"error message = '([^']*)'")
+_HDF5_ERRNO = re.compile(r"errno = (\d+)")
+
+
+def errno_of(exc):
+    """The OS error number behind an exception, also from libhdf5's message
+    (h5py raises OSError, ValueError or RuntimeError with the errno in the text)."""
+    if getattr(exc, "errno", None):
+        return exc.errno
+    m = _HDF5_ERRNO.search(str(exc))
+    return int(m.group(1)) if m else None
+
+
+def reason(exc):
+    """The operating system's words for a failed write or read, on one line."""
+    if getattr(exc, "strerror", None):
+        text = exc.strerror
+    else:
+        text = str(exc)
+        m = _HDF5_MESSAGE.search(text)
+        if m:
+            text = m.group(1)
+        else:
+            text = " ".join(text.split())[:200] or type(exc).__name__
+    if errno_of(exc) in FULL_ERRNOS:
+        text += " (the disk or a quota is full, or a file-size limit is reached)"
+    return text
+
+
 def write_error(path, exc, after=""):
-    """A write failure as a one-line SurrogateHopError ('no space left on device' ...)."""
-    reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
-    if getattr(exc, "errno", None) in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
-        reason += " (the disk or a quota is full, or a file-size limit is reached)"
-    return SurrogateHopError(f"writing {path} failed: {reason}" + (f"; {after}" if after else ""))
+    """A write failure as a one-line SurrogateHopError ('No space left on device' ...)."""
+    return SurrogateHopError(f"writing {path} failed: {reason(exc)}"
+                             + (f"; {after}" if after else ""))
 
 
 def _nearest_existing(folder):

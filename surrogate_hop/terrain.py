@@ -325,6 +325,8 @@ class Terrain:
         b = checks.real_array(blocks, "terrain blocks",
                               hint="rows [x_left, x_right, height] of numbers")
         b = b + 0.0   # -0.0 -> 0.0, so equal terrains hash equal
+        if b.size == 0:
+            raise SurrogateHopError("a terrain needs at least one block [x_left, x_right, height]")
         if b.ndim != 2 or b.shape[1] != 3:
             raise SurrogateHopError(
                 f"terrain blocks must have shape (m, 3), rows [x_left, x_right, height]; "

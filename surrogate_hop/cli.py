@@ -286,8 +286,10 @@ def build_parser():
         "dataset", help="sample the exact step map into an HDF5 dataset",
         description="Sample the exact flat-contact step map (xd, y_rel, theta, Pb, Pt) -> "
                     "(dx, xd_next, y_rel_next, E) over a space-filling design and write it "
-                    "to HDF5 in compressed chunks. Interrupted runs lose at most the chunk "
-                    "in flight: finish them with --resume.")
+                    "to HDF5 in checksummed chunks (the file's space is reserved before any "
+                    "work). Interrupted or failed runs lose at most the chunk in flight: "
+                    "finish them with --resume, which also recomputes a chunk that fails "
+                    "its checksum.")
     p.add_argument("out", help="HDF5 file to write")
     p.add_argument("-n", type=int, default=200_000, help="number of samples (default 200000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the design (default 0)")

@@ -81,37 +81,52 @@ def real_number(v, name, lo=None, hi=None, *, lo_open=False, hi_open=False, hint
     SurrogateHopError
         Not a real number, not finite, too large for a float, or out of range.
     """
-    rng = _range_text(lo, hi, lo_open, hi_open)
-    tail = f"; {hint}" if hint else ""
-    number = "a number " + rng if rng else "a number"
-    if _is_bool(v) or not isinstance(v, numbers.Real):
-        raise SurrogateHopError(f"{name} must be {number}, got {shown(v)} "
-                                f"({type(v).__name__}){tail}")
-    try:
-        x = float(v)
-    except (OverflowError, ValueError, TypeError):
-        raise SurrogateHopError(f"{name} must be {number}, got {shown(v)} "
-                                f"(too large for a float){tail}") from None
+    def fail(why=""):
+        # the message is built only on failure: this check sits on hot paths
+        rng = _range_text(lo, hi, lo_open, hi_open)
+        tail = f"; {hint}" if hint else ""
+        number = "a number " + rng if rng else "a number"
+        if why == "type":
+            text = f"must be {number}, got {shown(v)} ({type(v).__name__})"
+        elif why == "overflow":
+            text = f"must be {number}, got {shown(v)} (too large for a float)"
+        elif why == "finite":
+            text = f"must be a finite number{' ' + rng if rng else ''}, got {shown(v)}"
+        else:
+            text = f"must be {rng}, got {shown(v)}"
+        return SurrogateHopError(f"{name} {text}{tail}")
+
+    if type(v) is float:        # the common case, without the ABC check
+        x = v
+    elif _is_bool(v) or not isinstance(v, numbers.Real):
+        raise fail("type")
+    else:
+        try:
+            x = float(v)
+        except (OverflowError, ValueError, TypeError):
+            raise fail("overflow") from None
     if not math.isfinite(x):
-        raise SurrogateHopError(f"{name} must be a finite number{' ' + rng if rng else ''}, "
-                                f"got {shown(v)}{tail}")
+        raise fail("finite")
     if ((lo is not None and (x < lo or (lo_open and x == lo)))
             or (hi is not None and (x > hi or (hi_open and x == hi)))):
-        raise SurrogateHopError(f"{name} must be {rng}, got {shown(v)}{tail}")
+        raise fail()
     return x
 
 
 def whole_number(v, name, lo=None, hi=None, *, hint=""):
     """A whole number (int or numpy integer, not bool) in [lo, hi], as an int."""
-    rng = _range_text(lo, hi)
-    tail = f"; {hint}" if hint else ""
-    number = "a whole number " + rng if rng else "a whole number"
+    def fail(with_type):
+        rng = _range_text(lo, hi)
+        number = "a whole number " + rng if rng else "a whole number"
+        kind = f" ({type(v).__name__})" if with_type else ""
+        return SurrogateHopError(f"{name} must be {number}, got {shown(v)}{kind}"
+                                 + (f"; {hint}" if hint else ""))
+
     if _is_bool(v) or not isinstance(v, numbers.Integral):
-        raise SurrogateHopError(f"{name} must be {number}, got {shown(v)} "
-                                f"({type(v).__name__}){tail}")
+        raise fail(True)
     v = int(v)
     if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise SurrogateHopError(f"{name} must be {number}, got {shown(v)}{tail}")
+        raise fail(False)
     return v
 
 
@@ -161,6 +176,11 @@ def real_array(a, name, *, shape=None, finite=False, hint=""):
     -------
     ndarray of float64
     """
+    if type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous:
+        arr = a                 # the common case: nothing to convert
+        if shape is not None or finite:
+            return _checked(arr, arr, name, shape, finite, hint)
+        return arr
     tail = f"; {hint}" if hint else ""
     if a is None or isinstance(a, (str, bytes, dict, set)):
         raise SurrogateHopError(f"{name} must be an array of numbers, got {shown(a)} "
@@ -186,15 +206,21 @@ def real_array(a, name, *, shape=None, finite=False, hint=""):
         what = _KIND_NAMES.get(kind, f"dtype {arr.dtype}")
         raise SurrogateHopError(f"{name} must hold real numbers, got an array of {what} "
                                 f"(dtype {arr.dtype}){tail}")
+    with np.errstate(over="ignore"):     # float128 beyond float64: inf, refused below
+        out = np.asarray(arr, dtype=np.float64, order="C")   # keeps a 0-d array 0-d
+    return _checked(arr, out, name, shape, finite, hint)
+
+
+def _checked(arr, out, name, shape, finite, hint):
+    """real_array's shape and finiteness checks of ``out`` (converted from ``arr``)."""
+    tail = f"; {hint}" if hint else ""
     if shape is not None:
-        if arr.ndim != len(shape) or any(s is not None and s != d
-                                         for s, d in zip(shape, arr.shape)):
+        if out.ndim != len(shape) or any(s is not None and s != d
+                                         for s, d in zip(shape, out.shape)):
             want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + \
                    ("," if len(shape) == 1 else "") + ")"
             raise SurrogateHopError(f"{name} must have shape {want}, got shape "
-                                    f"{arr.shape}{tail}")
-    with np.errstate(over="ignore"):     # float128 beyond float64: inf, refused below
-        out = np.asarray(arr, dtype=np.float64, order="C")   # keeps a 0-d array 0-d
+                                    f"{out.shape}{tail}")
     if finite:
         bad = ~np.isfinite(out)
         if bad.any():

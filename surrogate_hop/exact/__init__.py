@@ -38,11 +38,22 @@ def check_parameters(beta, rtol, atol):
     against its range (``BETA_RANGE``, ``RTOL_RANGE``, ``ATOL_RANGE``);
     SurrogateHopError naming the value and its range otherwise. The command
     line's ``--beta``, ``--rtol`` and ``--atol`` are checked here too."""
-    return (checks.real_number(beta, "beta", *BETA_RANGE, hint="the leg gain k l0 / (m g)"),
-            checks.real_number(rtol, "rtol", *RTOL_RANGE,
-                               hint="DOP853's relative tolerance (default 1e-12)"),
-            checks.real_number(atol, "atol", *ATOL_RANGE,
-                               hint="DOP853's absolute tolerance (default 1e-12)"))
+    key = (type(beta), beta, type(rtol), rtol, type(atol), atol)
+    try:
+        return _CHECKED_PARAMETERS[key]     # exact.step sits in the planner's loop
+    except (KeyError, TypeError):
+        pass
+    checked = (checks.real_number(beta, "beta", *BETA_RANGE, hint="the leg gain k l0 / (m g)"),
+               checks.real_number(rtol, "rtol", *RTOL_RANGE,
+                                  hint="DOP853's relative tolerance (default 1e-12)"),
+               checks.real_number(atol, "atol", *ATOL_RANGE,
+                                  hint="DOP853's absolute tolerance (default 1e-12)"))
+    if len(_CHECKED_PARAMETERS) < 64:
+        _CHECKED_PARAMETERS[key] = checked
+    return checked
+
+
+_CHECKED_PARAMETERS = {}    # parameter triples already checked (valid ones only)
 
 
 def as_input_rows(Q, name="Q"):
@@ -174,10 +185,11 @@ def _blocks_of(terr):
     real numbers, 1 to ``terrain.BLOCKS_MAX`` rows, each of positive length,
     sorted and not overlapping, within the terrain module's size limits.
     (Unlike a Terrain, an array may start at x < 0 and is not merged.)"""
-    from .. import terrain as _terrain
+    from ..terrain import Terrain
 
-    if isinstance(terr, _terrain.Terrain):
+    if type(terr) is Terrain or isinstance(terr, Terrain):
         return terr.blocks
+    from .. import terrain as _terrain
     b = checks.real_array(getattr(terr, "blocks", terr), "terrain blocks", shape=(None, 3),
                           finite=True, hint="a Terrain or rows [x_left, x_right, height]")
     if not 1 <= b.shape[0] <= _terrain.BLOCKS_MAX:
@@ -226,16 +238,17 @@ def step(z, u, terr, beta=BETA, rtol=RTOL, atol=ATOL):
                 energy_parts=nan3, l_min=np.nan, t_touchdown=np.nan,
                 t_stance=np.nan, q_takeoff=np.nan)
     # NaN fails the comparison: non-finite is out of range too
-    if not (np.all(np.abs(z) <= INPUT_LIMIT) and np.all(np.abs(u) <= INPUT_LIMIT)) or z[1] <= 0:
+    if not all(abs(v) <= INPUT_LIMIT for v in (*z.tolist(), *u.tolist())) or z[1] <= 0:
         return StepResult(status=STATUS_CODE["bad_input"], foothold=np.full(2, np.nan), **fail)
     status, x_c, h_c = _sm.touchdown_on_blocks(z[0], z[1], z[2], u[0], blocks)
     if status != OK:
         return StepResult(status=int(status), foothold=np.full(2, np.nan), **fail)
-    row = np.array([[z[1], z[2] - h_c, u[0], u[1], u[2]]])
-    outs = np.full((1, _sm.N_OUT), np.nan)
-    codes = np.full(1, NOT_RUN, dtype=np.int64)
-    _run_rows(_sm.flat_step_serial_kernel, row, beta, rtol, atol, outs, codes)
-    out, status = outs[0], int(codes[0])
+    out = np.full(_sm.N_OUT, np.nan)
+    try:
+        status = int(_sm.flat_step_row(np.array([z[1], z[2] - h_c, u[0], u[1], u[2]]),
+                                       beta, rtol, atol, out))
+    except Exception:       # noqa: BLE001 - a row the compiled code cannot compute
+        status = STATUS_CODE["integrator_failure"]
     if status != OK:
         return StepResult(status=int(status), foothold=np.array([x_c, h_c]), **fail)
     return StepResult(

@@ -176,6 +176,8 @@ def real_array(a, name, *, shape=None, finite=False, hint=""):
     -------
     ndarray of float64
     """
+    if type(a) is float:
+        a = np.asarray(a)       # a Python float: a 0-d float64 array
     if type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous:
         arr = a                 # the common case: nothing to convert
         if shape is not None or finite:

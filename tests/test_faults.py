@@ -12,6 +12,7 @@ The durability half (full disk, kills, two writers, corrupt chunks) is in
 ``test_durability.py``.
 """
 import json
+import os
 import shutil
 
 import h5py
@@ -935,3 +936,62 @@ def test_damaged_attributes_are_one_line_on_the_command_line(capsys, tmp_path, b
     assert rc == 2 and line.startswith(f"surrogate-hop {command}: error: ")
     for w in words:
         assert w in line, line
+
+
+# -- read-only output folders: refused before any work ------------------------------
+
+READ_ONLY_CASES = [
+    (["dataset", "{ro}/ds.h5", "-n", "100"], "dataset", "cannot write the dataset in folder"),
+    (["fit", "{ds}", "-o", "{ro}/s.h5"], "fit", "cannot write the surrogate in folder"),
+    (["fit", "{ds}", "-o", "{tmp}/s.h5", "--figures", "{ro}/figs"], "fit",
+     "cannot write the figures in folder"),
+    (["compare", "--terrains", "flat:0", "--scipy-replans", "0", "--out", "{ro}/cmp"],
+     "compare", "cannot write the compare output in folder"),
+    (["compare", "--terrains", "flat:0", "--scipy-replans", "0", "--out", "{ro}"], "compare",
+     "cannot write the compare output in folder"),
+]
+
+
+def _read_only_cli(capsys, files, tmp_path, args, command, words):
+    ro = tmp_path / "ro"
+    ro.mkdir(exist_ok=True)
+    args = [a.replace("{ro}", str(ro)) for a in expand(args, files, tmp_path)]
+    rc, line = one_line_cli(capsys, [*args, "--quiet"])
+    assert rc == 2 and line.startswith(f"surrogate-hop {command}: error: {words} ")
+    assert "choose another path" in line
+    assert sorted(os.listdir(ro)) == [] and not (tmp_path / "s.h5").exists()
+
+
+@pytest.mark.parametrize("args, command, words", READ_ONLY_CASES,
+                         ids=[" ".join(c[0][:2]) + str(i) for i, c in enumerate(READ_ONLY_CASES)])
+def test_a_read_only_folder_is_refused_before_any_work(capsys, files, tmp_path, monkeypatch,
+                                                       args, command, words):
+    """A folder no file can be created in (the probe's file creation fails as it
+    does on a read-only folder; running as root, permission bits alone would
+    not stop it). Before: compare and fit failed only after the work."""
+    import tempfile
+
+    real = tempfile.mkstemp
+    ro = str(tmp_path / "ro")
+
+    def mkstemp(*a, dir=None, **k):
+        if dir is not None and os.path.abspath(str(dir)) == ro:
+            raise PermissionError(13, "Permission denied")
+        return real(*a, dir=dir, **k)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+    _read_only_cli(capsys, files, tmp_path, args, command, words)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes in a read-only folder")
+@pytest.mark.parametrize("args, command, words", READ_ONLY_CASES,
+                         ids=[" ".join(c[0][:2]) + str(i) for i, c in enumerate(READ_ONLY_CASES)])
+def test_a_real_read_only_folder_is_refused_before_any_work(capsys, files, tmp_path, args,
+                                                            command, words):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        _read_only_cli(capsys, files, tmp_path, args, command, words)
+    finally:
+        ro.chmod(0o755)

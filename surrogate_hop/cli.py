@@ -114,8 +114,9 @@ def _user_errors(cmd):
         except SurrogateHopError:
             raise
         except OSError as exc:
-            from .files import write_error
-            raise write_error(getattr(exc, "filename", None) or "a file", exc) from None
+            from .files import reason
+            where = getattr(exc, "filename", None)
+            raise SurrogateHopError(f"{reason(exc)}: {where}" if where else reason(exc)) from None
         except MemoryError:
             raise SurrogateHopError("out of memory; use smaller options (-n, --terrains)") from None
     return wrapped

@@ -569,15 +569,17 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
             f, repaired = _create(path, settings), []
         bar = None
         k = None
+        done = None
         try:
-            done = np.asarray(f["chunk_done"][:], dtype=bool)
-            todo = np.flatnonzero(~done)
+            with _writing():
+                done = np.asarray(f["chunk_done"][:], dtype=bool)
+                todo = np.flatnonzero(~done)
+                if len(todo) and bool(f.attrs.get("complete", False)):
+                    f.attrs["complete"] = False
+                    _sync(f)
             if len(todo):
                 from tqdm import tqdm
 
-                if bool(f.attrs.get("complete", False)):
-                    f.attrs["complete"] = False
-                    _sync(f)
                 # A Latin hypercube is one object of n points: draw it once.
                 U_all = design(n, settings["seed"], "lhs") if settings["sampler"] == "lhs" else None
                 bar = tqdm(total=n, initial=int(_row_mask(done, n, chunk_size).sum()),
@@ -593,16 +595,17 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
                                                   settings["atol"], full=True, parallel=True)
                 rows = {"inputs": Q, "outputs": F[:, _OUTPUT_INDEX],
                         "status": status.astype(np.int8), "stance": F[:, _STANCE_INDEX]}
-                _write_chunk(f, a, b, rows)
-                _sync(f)
-                problem = _chunk_problem(f, a, b, rows)
-                if problem:
-                    raise _WriteCheckFailed(problem)
-                # Marked only once the rows are on disk and read back: a kill
-                # or a failed write before this line leaves the chunk to be
-                # recomputed, never half-trusted.
-                _mark_done(f, k)
-                _sync(f)
+                with _writing():
+                    _write_chunk(f, a, b, rows)
+                    _sync(f)
+                    problem = _chunk_problem(f, a, b, rows)
+                    if problem:
+                        raise _WriteCheckFailed(problem)
+                    # Marked only once the rows are on disk and read back: a
+                    # kill or a failed write before this line leaves the chunk
+                    # to be recomputed, never half-trusted.
+                    _mark_done(f, k)
+                    _sync(f)
                 done[k] = True
                 t_compute += time.perf_counter() - t0
                 n_computed += b - a
@@ -610,18 +613,17 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
                 if stop.requested:
                     raise KeyboardInterrupt
             k = None
-            complete = bool(np.asarray(f["chunk_done"][:], dtype=bool).all())
-            if complete != done.all():
-                raise _WriteCheckFailed("the chunk flags read back differ from the ones written")
-            f.attrs["complete"] = complete
-            _sync(f)
-            rows_done = _row_mask(done, n, chunk_size)
-            counts = _status_counts(f["status"][:], rows_done)
-        except SurrogateHopError:
-            raise
-        except (OSError, ValueError, RuntimeError, _WriteCheckFailed) as exc:
-            # h5py raises any of the three for a failed write (a full disk ...)
-            raise _write_failure(shown, settings, exc, k, done) from None
+            with _writing():
+                complete = bool(np.asarray(f["chunk_done"][:], dtype=bool).all())
+                if complete != done.all():
+                    raise _WriteCheckFailed("the chunk flags read back differ from the ones "
+                                            "written")
+                f.attrs["complete"] = complete
+                _sync(f)
+                rows_done = _row_mask(done, n, chunk_size)
+                counts = _status_counts(f["status"][:], rows_done)
+        except _WriteCheckFailed as exc:
+            raise _write_failure(shown, settings, exc.args[0], k, done) from None
         finally:
             if bar is not None:
                 bar.close()
@@ -635,7 +637,21 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
 
 
 class _WriteCheckFailed(Exception):
-    """A chunk read back differs from what was written (a write lost silently)."""
+    """A write failed (args[0]: the exception or the reason), or a chunk read
+    back differs from what was written (a write lost silently)."""
+
+
+@contextlib.contextmanager
+def _writing():
+    """Turn h5py's errors of a failed write or read-back into _WriteCheckFailed:
+    h5py raises OSError, ValueError or RuntimeError for what libhdf5 reports
+    (a full disk, an I/O error), so only the file operations are wrapped."""
+    try:
+        yield
+    except _WriteCheckFailed:
+        raise
+    except (OSError, ValueError, RuntimeError) as exc:
+        raise _WriteCheckFailed(exc) from None
 
 
 def _write_chunk(f, a, b, rows):
@@ -710,12 +726,15 @@ def _write_failure(path, settings, exc, k, done):
     if k is not None:
         a, b = _chunk_rows(k, n, chunk_size)
         where = f" at chunk {int(k)} (rows {a}-{b - 1})"
-    held = int(_row_mask(done, n, chunk_size).sum())
-    reason = _reason(exc)
+    reason = exc if isinstance(exc, str) else _reason(exc)
+    if done is None:
+        held = "the file's chunks marked done are checked"
+    else:
+        held = (f"the file is marked incomplete and holds "
+                f"{int(_row_mask(done, n, chunk_size).sum())} of {n} rows, each checked")
     return SurrogateHopError(
-        f"writing {path} failed{where}: {reason}; the file is marked incomplete and holds "
-        f"{held} of {n} rows, each checked; fix the cause, then continue it with: "
-        + _resume_command(path, settings))
+        f"writing {path} failed{where}: {reason}; {held}; fix the cause, then continue it "
+        "with: " + _resume_command(path, settings))
 
 
 def _chunk_rows(k, n, chunk_size):

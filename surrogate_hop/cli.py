@@ -20,15 +20,60 @@ def _add_common(p):
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _user_errors(cmd):
+    """A subcommand whose operating-system and memory errors are one-line errors
+    too (SurrogateHopError, which ``main`` prints), not tracebacks."""
+    import functools
+
+    @functools.wraps(cmd)
+    def wrapped(args):
+        try:
+            return cmd(args)
+        except SurrogateHopError:
+            raise
+        except OSError as exc:
+            from .files import reason
+            where = getattr(exc, "filename", None)
+            raise SurrogateHopError(f"{reason(exc)}: {where}" if where else reason(exc)) from None
+        except MemoryError:
+            raise SurrogateHopError("out of memory; use smaller options (-n, --terrains)") from None
+    return wrapped
+
+
+def _one_line_errors(parser):
+    """argparse's errors on one line, like every other error of the command
+    (no usage block; --help has it), unknown options included (which argparse
+    would leave to the top-level parser)."""
+    def error(message):
+        parser.exit(EXIT_USAGE, f"{parser.prog}: error: {message} (see '{parser.prog} "
+                                "--help')\n")
+
+    parse_known_args = parser.parse_known_args
+
+    def parse_all_args(args=None, namespace=None):
+        # everything after the subcommand's name is the subcommand's to parse
+        namespace, extras = parse_known_args(args, namespace)
+        if extras:
+            error(f"unrecognized arguments: {' '.join(extras)}")
+        return namespace, extras
+
+    parser.error = error
+    parser.parse_known_args = parse_all_args
+    return parser
+
+
+@_user_errors
 def _cmd_run(args):
     import json
 
-    from . import planner, plots
+    from . import files, planner, plots
     from .planner.receding import check_options
     from .terrain import Terrain
 
     # before any work: loading the kernels can take 30 s
     check_options(args.horizon, args.leg_length, args.extra_steps)
+    if args.terrain_file and args.seed is not None:
+        raise SurrogateHopError("--seed draws a generated terrain; a --terrain-file has none")
     plant = planner.Plant(beta=args.plant_beta, force_scale=args.force_scale,
                           angle_scale=args.angle_scale, apex_noise=args.noise,
                           pushes=tuple(args.push), seed=args.noise_seed)
@@ -45,10 +90,10 @@ def _cmd_run(args):
         terr = Terrain.from_json(args.terrain_file)
         name = os.path.splitext(os.path.basename(args.terrain_file))[0]
     else:
-        terr = Terrain.generate(args.terrain, seed=args.seed)
-        name = f"{args.terrain}-{args.seed}"
-    out = args.out or os.path.join("runs", name)
-    _writable_folder(out)
+        seed = 0 if args.seed is None else args.seed
+        terr = Terrain.generate(args.terrain, seed=seed)
+        name = f"{args.terrain}-{seed}"
+    out = files.output_folder(args.out or os.path.join("runs", name), "run output")
     # the model once, and its kernels loaded before the first apex, so that
     # the replan times are planning times
     model = planner.make_model(args.planner, args.surrogate)
@@ -82,10 +127,13 @@ def _cmd_run(args):
         if bar is not None:     # an error's line then starts a line of its own
             bar.close()
     rec = result.to_dict()
-    text = json.dumps(rec, indent=1, allow_nan=False)
-    _write_whole(os.path.join(out, "run.json"), lambda path: _write_text(path, text))
-    fig = None if args.no_figure else _write_whole(
-        os.path.join(out, "run.png"), lambda path: plots.run_figure(rec, path))
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise files.write_error(out, exc) from None
+    files.write_bytes_atomic(out / "run.json", json.dumps(rec, indent=1, allow_nan=False)
+                             .encode(), "run record")
+    fig = None if args.no_figure else plots.run_figure(rec, out / "run.png")
     if args.json:
         print(json.dumps(rec, allow_nan=False))
         return 0 if result.success else 1
@@ -121,49 +169,12 @@ def _cmd_run(args):
     return 0 if result.success else 1
 
 
-def _writable_folder(path):
-    """Make ``path`` (a folder) or say on one line why it cannot be written,
-    before any work."""
-    try:
-        os.makedirs(path, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        raise SurrogateHopError(f"output folder {path!r} is under or is a file") from None
-    except OSError as exc:
-        raise SurrogateHopError(f"cannot create output folder {path!r}: "
-                                f"{exc.strerror or exc}") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise SurrogateHopError(f"output folder {path!r} is not writable")
-
-
-def _write_text(path, text):
-    with open(path, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    return path
-
-
-def _write_whole(path, write):
-    """``write(tmp)`` to a temporary file beside ``path``, then renamed into
-    place: ``path`` is either its old self or the whole new file. A failed
-    write (a full disk) is a one-line error."""
-    root, ext = os.path.splitext(path)
-    tmp = f"{root}.tmp-{os.getpid()}{ext}"     # the extension tells the writer the format
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise SurrogateHopError(f"could not write {path}: {exc.strerror or exc}") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
-
-
+@_user_errors
 def _cmd_dataset(args):
     from . import dataset
 
-    box = dataset.parse_box(args.box) if args.box else None
+    # "--box=" is an empty box (an error), not the default
+    box = dataset.parse_box(args.box) if args.box is not None else None
     info = dataset.generate(
         args.out, n=args.n, seed=args.seed, sampler=args.sampler, box=box,
         beta=args.beta, rtol=args.rtol, atol=args.atol, chunk_size=args.chunk,
@@ -172,6 +183,7 @@ def _cmd_dataset(args):
     return 0
 
 
+@_user_errors
 def _cmd_fit(args):
     from . import surrogate
 
@@ -183,19 +195,24 @@ def _cmd_fit(args):
     return 0
 
 
+@_user_errors
 def _cmd_compare(args):
-    import json
     import os
 
-    from . import compare
+    from . import compare, files
 
     try:
         terrains = [(kind, int(seed)) for kind, seed in (t.split(":") for t in args.terrains)]
     except ValueError:
-        raise SurrogateHopError("terrains are kind:seed, e.g. stones:0 stairs:1") from None
-    # before any work: the step-map table alone takes seconds
+        raise SurrogateHopError("terrains are kind:seed with a whole-number seed, e.g. "
+                                "stones:0 stairs:1") from None
+    # before any work: the step-map table alone takes seconds, the runs minutes
     terrains, replans = compare.check_arguments(terrains, args.scipy_replans)
-    os.makedirs(args.out, exist_ok=True)
+    out = files.output_folder(args.out, "compare output")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise files.write_error(out, exc) from None
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -220,13 +237,8 @@ def _cmd_compare(args):
             bar.close()
     text = compare.format_tables(result)
     print(text)
-    paths = [os.path.join(args.out, name) for name in ("compare.json", "compare.md")]
-    with open(paths[0], "w") as fh:
-        json.dump(result, fh, indent=1)
-    with open(paths[1], "w") as fh:
-        fh.write(text + "\n")
-    fig = compare.figure(result, os.path.join(args.out, "compare.png"))
-    print(f"\nwrote {', '.join(paths + [fig])}")
+    paths = compare.write_outputs(result, text, out)
+    print(f"\nwrote {', '.join(map(str, paths))}")
     return 0
 
 
@@ -326,7 +338,7 @@ def build_parser():
     src.add_argument("--terrain", choices=("stones", "stairs", "mixed", "flat"), default="mixed",
                      help="generated terrain kind (default mixed)")
     src.add_argument("--terrain-file", help="terrain JSON {blocks: [[x_left, x_right, height]...], length}")
-    p.add_argument("--seed", type=int, default=0, help="terrain seed (default 0)")
+    p.add_argument("--seed", type=int, help="seed of the generated terrain (default 0)")
     p.add_argument("--planner", choices=("surrogate", "exact"), default="surrogate",
                    help="step model inside the planner (the plant is always the exact map)")
     p.add_argument("--horizon", type=float, default=4.0, help="preview distance (default 4)")
@@ -372,14 +384,17 @@ def build_parser():
                    help="stop when no plan passes the exact check, instead of taking a safe "
                         "step searched on the exact map")
     _add_common(p)
+    _one_line_errors(p)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser(
         "dataset", help="sample the exact step map into an HDF5 dataset",
         description="Sample the exact flat-contact step map (xd, y_rel, theta, Pb, Pt) -> "
                     "(dx, xd_next, y_rel_next, E) over a space-filling design and write it "
-                    "to HDF5 in compressed chunks. Interrupted runs lose at most the chunk "
-                    "in flight: finish them with --resume.")
+                    "to HDF5 in checksummed chunks (the file's space is reserved before any "
+                    "work). Interrupted or failed runs lose at most the chunk in flight: "
+                    "finish them with --resume, which also recomputes a chunk that fails "
+                    "its checksum.")
     p.add_argument("out", help="HDF5 file to write")
     p.add_argument("-n", type=int, default=200_000, help="number of samples (default 200000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the design (default 0)")
@@ -392,9 +407,12 @@ def build_parser():
     p.add_argument("--rtol", type=float, default=1e-12, help="DOP853 rtol (default 1e-12)")
     p.add_argument("--atol", type=float, default=1e-12, help="DOP853 atol (default 1e-12)")
     p.add_argument("--chunk", type=int, default=8192, help="rows per chunk (default 8192)")
-    p.add_argument("--resume", action="store_true", help="complete an interrupted file")
-    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    p.add_argument("--resume", action="store_true", help="complete an interrupted file (chunks "
+                   "that fail their checksum are computed again)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file (refused "
+                   "while another process writes it)")
     _add_common(p)
+    _one_line_errors(p)
     p.set_defaults(func=_cmd_dataset)
 
     p = sub.add_parser(
@@ -412,6 +430,7 @@ def build_parser():
     p.add_argument("--figures", help="folder for the accuracy figures (default: beside the output)")
     p.add_argument("--force", action="store_true", help="overwrite an existing surrogate file")
     _add_common(p)
+    _one_line_errors(p)
     p.set_defaults(func=_cmd_fit)
     p = sub.add_parser(
         "compare", help="accuracy against speed: exact map, surrogates, planners",
@@ -429,6 +448,7 @@ def build_parser():
                    help="plain-scipy replans to time, each several seconds (default 2; 0 skips)")
     p.add_argument("--out", default="compare", help="output folder (default ./compare)")
     _add_common(p)
+    _one_line_errors(p)
     p.set_defaults(func=_cmd_compare)
     return parser
 

@@ -8,7 +8,7 @@ from .terrain import EDGE_MARGIN
 
 
 def run_figure(result, path):
-    """Draw a run record (``RunResult.to_dict()``) to ``path`` (PNG/PDF)."""
+    """Draw a run record (``RunResult.to_dict()``) to ``path`` (PNG), written whole."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -68,6 +68,18 @@ def run_figure(result, path):
         if any(name for _, _, name in series):
             a.legend(loc="upper right", fontsize=8)
     a.set_xlabel("step")
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    save_figure(fig, path, "run figure", dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def save_figure(fig, path, what="figure", **kwargs):
+    """``fig`` drawn in memory as PNG and written whole
+    (``files.write_bytes_atomic``): ``path`` is its old self or the new
+    figure, never a part of it."""
+    import io
+
+    from . import files
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", **kwargs)
+    files.write_bytes_atomic(path, buffer.getvalue(), what)

@@ -27,7 +27,8 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, words):
 
 @pytest.mark.parametrize("args, words", [
     (("run", "--extra-steps", "5"), "--extra-steps"),
-    (("run", "--horizon", "-1"), "horizon must be a positive distance"),
+    (("run", "--horizon", "-1"), "horizon must be in (0, 30]"),
+    (("run", "--horizon", "1e9"), "horizon must be in (0, 30]"),
     (("run", "--horizon", "0.5"), "shorter than the shortest step"),
     (("run", "--leg-length", "0"), "leg length"),
     # a negative count used to run no replans, silently; a bad terrain was

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import exact
+from .. import checks, exact
 from ..errors import SurrogateHopError
 from . import check as chk
 from . import recovery, regions, sqp, tightening
@@ -20,6 +20,7 @@ from .plant import Plant
 
 GRAVITY = 9.81          # m/s^2, for the real-time budget of a hopper of given leg length
 MAX_EXTRA_STEPS = 2     # the first doubles the replan time; a second gained nothing on seeds 0-9
+MAX_HORIZON = 30.0      # previews past this plan NLPs of 30 steps and more: minutes a replan
 START = {"x": 0.0, "xd": 1.1, "y": 1.2}   # paper's start apex (y above the first block)
 
 
@@ -214,13 +215,14 @@ def check_options(horizon=4.0, leg_length=1.0, extra_steps=0, limits=None):
     bad one. The command line calls it before any work: loading the
     planner's kernels can take 30 s."""
     limits = limits or Limits()
-    if not (np.isfinite(horizon) and horizon > 0):
-        raise SurrogateHopError(f"horizon must be a positive distance, got {horizon!r}")
+    horizon = checks.real_number(horizon, "horizon", 0.0, MAX_HORIZON, lo_open=True,
+                                 hint="the preview must be a positive distance (a preview of "
+                                      "d plans up to d / D_min steps at once)")
     if horizon < limits.step_length[0]:
         raise SurrogateHopError(f"horizon {horizon} is shorter than the shortest step "
                                 f"{limits.step_length[0]}: nothing to plan")
-    if not (np.isfinite(leg_length) and leg_length > 0):
-        raise SurrogateHopError(f"leg length must be positive (metres), got {leg_length!r}")
+    leg_length = checks.real_number(leg_length, "leg length", 0.0, 100.0, lo_open=True,
+                                    hint="in metres")
     return float(horizon), float(leg_length), check_extra_steps(extra_steps)
 
 

@@ -210,6 +210,16 @@ def test_a_failed_run_record_is_strict_json(model):
     json.dumps(r.to_dict(), allow_nan=False)
 
 
+@pytest.mark.parametrize("start, words", [
+    ({"x": 0.0, "xd": 0.0, "y": 1.2}, "start xd"), ({"x": 0.0, "xd": 5.0, "y": 1.2}, "start xd"),
+    ({"x": 0.0, "xd": 1.1, "y": 0.5}, "start y"), ({"x": -1.0, "xd": 1.1, "y": 1.2}, "start x"),
+    ({"x": 0.0, "xd": "1.1", "y": 1.2}, "start xd"), ({"x": 0.0, "xd": 1.1}, "keys"),
+])
+def test_a_bad_start_is_refused_by_name(model, start, words):
+    with pytest.raises(SurrogateHopError, match=words):
+        run(Terrain.flat(), planner=model, start=start)
+
+
 def test_bad_options_are_refused_by_name():
     for fields, words in (({"foothold_backoff": (0.1, 0.2, 0.3)}, "foothold_backoff"),
                           ({"foothold_backoff": -1}, "foothold_backoff"),

@@ -226,6 +226,22 @@ def check_options(horizon=4.0, leg_length=1.0, extra_steps=0, limits=None):
     return float(horizon), float(leg_length), check_extra_steps(extra_steps)
 
 
+def check_start(start, model, terr):
+    """The start apex {"x", "xd", "y"} as floats: above the first block, its
+    speed inside the model's sampled domain, its height above the first
+    block's top enough for a foot to reach it; SurrogateHopError naming
+    the bad one."""
+    if not isinstance(start, dict) or set(start) != {"x", "xd", "y"}:
+        raise SurrogateHopError(f"start must be a dict with keys x, xd, y, got {start!r}")
+    lo, hi = float(model.domain_low[0]), float(model.domain_high[0])
+    return {"x": checks.real_number(start["x"], "start x", 0.0, float(terr.blocks[0, 1]),
+                                    hint="the start apex lies above the first block"),
+            "xd": checks.real_number(start["xd"], "start xd", lo, hi,
+                                     hint="the planner's model is sampled there"),
+            "y": checks.real_number(start["y"], "start y", 1.0, 3.0,
+                                    hint="height above the first block's top")}
+
+
 def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         limits=None, leg_length=1.0, beta=exact.BETA, max_steps=None, progress=None,
         extra_steps=0, plant=None, options=None):
@@ -277,7 +293,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     horizon, leg_length, extra_steps = check_options(horizon, leg_length, extra_steps, limits)
     model = planner if hasattr(planner, "evaluate_into") else make_model(planner, surrogate, beta)
     planner = getattr(model, "name", planner)
-    start = dict(START if start is None else start)
+    start = check_start(START if start is None else start, model, terr)
     ground = float(terr.blocks[0, 2])
     goal = (start["xd"], start["y"] + ground, start["y"])  # speed, height, height above ground
     z = np.array([start["x"], start["xd"], start["y"] + ground])

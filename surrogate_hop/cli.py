@@ -348,7 +348,7 @@ def build_parser():
                         "cheapest), executed with exact checks and re-solved from each apex")
     p.add_argument("--extra-steps", type=_extra_steps, default=0, metavar="K",
                    help="also solve receding plans of up to K more steps than the preview's "
-                        "floor(d / D_min) (MODEL.md's range; default 0): shorter steps, a "
+                        "floor(d / D_min) (docs/model.md's range; default 0): shorter steps, a "
                         "cheaper gait, about twice the replan time for K = 1")
     p.add_argument("--surrogate", help="surrogate file (default: the shipped one)")
     p.add_argument("--leg-length", type=float, default=1.0,

@@ -6,7 +6,7 @@ Pt) instead, where
 
     v_td = sqrt(2 (y_rel - cos theta))
 
-is the vertical speed at touchdown (MODEL.md, "Descent"). The map has a
+is the vertical speed at touchdown (docs/model.md, section 3). The map has a
 square-root corner in y_rel at y_rel = cos theta; in v_td it is smooth, and
 the surrogates are polynomials in v_td, so the design is uniform in v_td. The
 stored input column is y_rel = cos theta + v_td^2 / 2, the map's own input.

@@ -1,7 +1,7 @@
 """Block terrain, its seeded generators, and the two smooth views the planner uses.
 
 A terrain is a sorted list of solid blocks ``[x_left, x_right, height]`` in leg
-lengths (MODEL.md, "Terrain"). Between two blocks that do not touch lies a
+lengths (docs/model.md, section 6). Between two blocks that do not touch lies a
 ditch (no support); touching blocks of different heights form a stair edge.
 The exact map simulates on the blocks themselves. The planner sees them through
 

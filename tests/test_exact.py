@@ -90,7 +90,7 @@ def test_energy_change_and_work_closed_forms():
     Pb, Pt = Q[ok, 3], Q[ok, 4]
     change = (0.5 * F[ok, 1] ** 2 + F[ok, 2]) - (0.5 * Q[ok, 0] ** 2 + Q[ok, 1])
     assert np.max(np.abs(change - (Pt - Pb) * delta)) < 1e-10
-    # integrated work against the closed forms of MODEL.md
+    # integrated work against the closed forms of docs/model.md
     assert np.max(np.abs(F[ok, cols.index("E_spring")] - BETA * delta ** 2)) < 1e-10
     assert np.max(np.abs(F[ok, cols.index("E_Pb")] - Pb * delta)) < 1e-10
     assert np.max(np.abs(F[ok, cols.index("E_Pt")] - Pt * delta)) < 1e-10

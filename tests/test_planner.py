@@ -312,7 +312,7 @@ def test_a_views_regions_answer_as_plain_python_does():
 
 def test_set_target_and_set_start_write_the_bounds_of_their_definitions():
     """The NLP's bounds after set_problem, written by two kernels, against
-    the definitions of MODEL.md written plainly, for receding and final
+    the definitions of docs/model.md written plainly, for receding and final
     targets with and without their bands."""
     rng = np.random.default_rng(8)
     model = ExactModel()
@@ -731,7 +731,7 @@ def test_extra_steps_widen_only_the_receding_step_counts(model):
 
 
 def test_an_extra_step_lets_level_ground_take_shorter_cheaper_steps():
-    """At d = 4, MODEL.md's N <= floor(4 / 1.05) = 3 makes every plan's
+    """At d = 4, docs/model.md's N <= floor(4 / 1.05) = 3 makes every plan's
     steps average at least 4 / 3; with one more step allowed, the plans take
     four, the executed steps are shorter, and the run costs less."""
     model = make_model("surrogate")
@@ -785,7 +785,7 @@ def test_final_plan_starts_before_the_preview_reaches_the_end():
 def test_an_early_final_window_without_a_final_plan_plans_the_preview():
     """On stairs seed 5, from x = 17 the preview ends FINAL_EARLY short of
     D: the final window is open, but no final plan fits; the planner then
-    plans the preview, as MODEL.md does until the preview reaches D,
+    plans the preview, as docs/model.md does until the preview reaches D,
     rather than falling back on a final plan's near miss."""
     hp = HorizonPlanner(make_model("surrogate"), LIM, 4.0)
     goal = (1.1, 1.2, 1.2)

@@ -1,7 +1,7 @@
 """Physics checks of the scipy reference step map (surrogate_hop.exact.reference).
 
 The reference is the yardstick for the fast map, so it is checked here only
-against closed forms and physical invariants (MODEL.md, "Structure worth
+against closed forms and physical invariants (docs/model.md, section 10, "Structure worth
 exploiting"), never against another implementation.
 """
 import math

@@ -1,7 +1,7 @@
 """Tests of surrogate_hop.terrain: validation, generators, files, true height,
 the planner's smoothed height and terrain cost, the ppval kernel, and crop.
 
-Expectations are computed here from the specification (MODEL.md "Terrain" and
+Expectations are computed here from the specification (docs/model.md, section 6, and
 the module's stated constants), not read back from the code under test.
 """
 import json

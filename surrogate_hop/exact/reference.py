@@ -8,7 +8,7 @@ fast map apart from the status codes and physical limits in
 :mod:`surrogate_hop.exact.status`. It is deliberately simple and slow: the
 right-hand side is a Python function called once per stage.
 
-The equations are those of ``MODEL.md`` (section "State, controls, phases"),
+The equations are those of ``docs/model.md`` (section 3, "One step, apex to apex"),
 on flat ground, in the coordinates of one step relative to its contact:
 
 1. **Descent** (analytic). From an apex at height ``y_rel`` above the contact,
@@ -16,7 +16,7 @@ on flat ground, in the coordinates of one step relative to its contact:
    the hip), touchdown happens after ``t_td = sqrt(2 (y_rel - cos theta))``
    with touchdown leg velocities ``l' = -xd sin theta - t_td cos theta`` and
    ``l q' = -xd cos theta + t_td sin theta``.
-2. **Stance** in polar coordinates about the foot (MODEL.md, step 2)::
+2. **Stance** in polar coordinates about the foot (docs/model.md, section 3)::
 
        l''   = l q'^2 - cos q + F
        l q'' = -2 l' q' + sin q
@@ -24,7 +24,7 @@ on flat ground, in the coordinates of one step relative to its contact:
    with ``F = Pb + beta (1 - l)`` in compression (until ``l' = 0``) and
    ``F = Pt + beta (1 - l)`` in restitution (until ``l = 1``). Two work
    integrals ride along: ``W_spring' = beta (1 - l) |l'|`` and
-   ``W_travel' = |l'|`` (MODEL.md, "Energy and cost of transport").
+   ``W_travel' = |l'|`` (docs/model.md, section 4).
 3. **Ascent** (analytic): ballistic flight to the next apex.
 
 Every failure is a status code, never an exception; all float outputs of a
@@ -62,7 +62,7 @@ FLOAT_KEYS = ("dx", "xd_next", "y_rel_next", "E", "E_spring", "E_Pb", "E_Pt",
 
 
 def _stance_rhs(t, s, P, beta, sign):
-    """Right-hand side of the stance ODE (MODEL.md, step 2).
+    """Right-hand side of the stance ODE (docs/model.md, section 3).
 
     Parameters
     ----------
@@ -244,7 +244,7 @@ def step_flat(q, beta=BETA, rtol=1e-12, atol=1e-12):
 
     Notes
     -----
-    Descent and ascent are closed-form (MODEL.md, steps 1 and 3); stance is
+    Descent and ascent are closed-form (docs/model.md, section 3); stance is
     integrated with ``solve_ivp(method="DOP853")`` and terminal events whose
     roots scipy refines on the dense output. Compression ends when ``l'``
     crosses zero upward; restitution starts from that state with the time
@@ -263,7 +263,7 @@ def step_flat(q, beta=BETA, rtol=1e-12, atol=1e-12):
     if xd <= 0.0 or abs(theta) >= 0.5 * math.pi or Pb < 0.0 or Pt < 0.0:
         return _failed(BAD_INPUT)
 
-    # Descent (MODEL.md step 1).
+    # Descent (docs/model.md, section 3).
     drop = y_rel - math.cos(theta)
     if drop <= 0.0:
         return _failed(NO_TOUCHDOWN)
@@ -294,7 +294,7 @@ def step_flat(q, beta=BETA, rtol=1e-12, atol=1e-12):
     E_Pb = Pb * travel_c
     E_Pt = Pt * travel_r
 
-    # Takeoff (l = 1) and ascent (MODEL.md step 3).
+    # Takeoff (l = 1) and ascent (docs/model.md, section 3).
     # The takeoff event puts l at 1 (to root precision); use l = 1 exactly.
     ld_to, q_to, qd_to = float(s_r[1]), float(s_r[2]), float(s_r[3])
     xd_to = -ld_to * math.sin(q_to) - qd_to * math.cos(q_to)

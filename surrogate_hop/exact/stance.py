@@ -1,7 +1,7 @@
 """The hopper in stance: polar equations of motion, phase events, and the
 DOP853 driver loop that integrates one phase to its first event.
 
-Equations (MODEL.md, "Stance"; the paper's Eq. 2), hip relative to the foot
+Equations (docs/model.md, section 3; the paper's Eq. 2), hip relative to the foot
 at l (-sin q, cos q), q measured from the vertical, positive with the foot
 ahead of the hip::
 

@@ -1,4 +1,4 @@
-"""Named outcomes of one step of the hopper (MODEL.md, "Failure modes").
+"""Named outcomes of one step of the hopper (docs/model.md, section 5).
 
 A step never raises: it returns one of these integer codes, and every
 output of a failed step is NaN. The codes are stable: datasets store them.

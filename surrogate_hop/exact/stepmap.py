@@ -1,6 +1,6 @@
 """The exact step-to-step (Poincare) map of the hopper, apex to apex.
 
-One step (MODEL.md, "State, controls, phases"; the paper's Eqs. 1-3):
+One step (docs/model.md, section 3; the paper's Eqs. 1-3):
 
 1. descent, closed form: from the apex (x, xd, y) the foot tip falls along
    (x + xd t + sin theta, y - t^2/2 - cos theta); on a flat top at h_c the

@@ -1,4 +1,4 @@
-"""Receding-horizon planning (MODEL.md, "The receding-horizon problem").
+"""Receding-horizon planning (docs/model.md, section 7).
 
 - ``nlp.py``       the NLP for fixed N: variables, constraint pieces, cost,
                    derivatives, stacked into one SQP problem;

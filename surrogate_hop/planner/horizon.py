@@ -230,7 +230,7 @@ class Plan:
 
 
 class HorizonPlanner:
-    """Solves the receding-horizon problem at an apex (MODEL.md).
+    """Solves the receding-horizon problem at an apex (docs/model.md).
 
     Parameters
     ----------
@@ -239,9 +239,9 @@ class HorizonPlanner:
     horizon : float
         Preview distance d.
     extra_steps : int
-        Receding plans of up to this many steps more than MODEL.md's
+        Receding plans of up to this many steps more than docs/model.md's
         floor(d / D_min) are solved too (see :meth:`problems`); 0, the
-        default, keeps to MODEL.md.
+        default, keeps to docs/model.md.
     options : PlannerOptions, optional
         Its back-offs tighten what the plans are held to: the leg-angle
         bounds (``self.limits`` are the tightened ones) and every foothold's
@@ -305,10 +305,10 @@ class HorizonPlanner:
         D: a step earlier, the hopper has one more step to shed speed and
         height, and waiting strands it too near the end, where no foothold
         is left for a final hop. ``final_early=False``: only once it
-        reaches D, as MODEL.md has it (see :meth:`plan`).
+        reaches D, as docs/model.md has it (see :meth:`plan`).
 
         A receding plan has N in [ceil(d / D_max), floor(d / D_min)] steps
-        (MODEL.md), and ``extra_steps`` more. Since the plan must reach at
+        (docs/model.md), and ``extra_steps`` more. Since the plan must reach at
         least x_0 + d, not exactly there, N = floor(d / D_min) + 1 steps are
         feasible too, and at d = 4 they are what lets a plan take steps
         shorter than d / 3 = 1.33: on level ground the steady gait of a

@@ -1,4 +1,4 @@
-"""The receding-horizon NLP of MODEL.md (the paper's Eq. 4) for a fixed N.
+"""The receding-horizon NLP of docs/model.md (the paper's Eq. 4) for a fixed N.
 
 Decision variables, 8 per step i = 0..N-1 (z_0 is the measured apex)::
 
@@ -50,7 +50,7 @@ Pieces (towr-style: each fills its own rows of c and its block of dc/dw):
                 (TERMINAL_SPEED_BAND, TERMINAL_HEIGHT_BAND in horizon.py),
                 or, where the preview reaches the end, x_N >= D,
                 xd_N = xd_goal, y_N = y_goal (from 1 m before the preview
-                reaches D, FINAL_EARLY in horizon.py: MODEL.md waits for the
+                reaches D, FINAL_EARLY in horizon.py: docs/model.md waits for the
                 preview to reach D, by when the hopper is often too near
                 the end to shed its speed and height in the steps left).
 

@@ -1,6 +1,6 @@
 """The piecewise-polynomial stance surrogate: numba evaluation and the file format.
 
-Only the stance is approximated; descent and ascent stay exact (MODEL.md,
+Only the stance is approximated; descent and ascent stay exact (docs/model.md,
 "Structure worth exploiting"). A row Q = (xd, y_rel, theta, Pb, Pt) is
 mapped to the sampling coordinates
 

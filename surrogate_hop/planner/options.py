@@ -64,7 +64,7 @@ class PlannerOptions:
     """
     foothold_backoff: tuple = (0.05, 0.05)
     backoff_gain: float = 3.0
-    backoff_max: float = 0.2
+    backoff_max: float = 0.3
     theta_backoff: float = 0.0
     viability_margin: tuple = (0.0, 0.0)
     viability_sigmas: float = 1.0

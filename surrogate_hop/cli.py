@@ -319,28 +319,24 @@ def _extra_steps(text):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def build_parser():
-    parser = argparse.ArgumentParser(
-        prog="surrogate-hop",
-        description="Fast receding-horizon planning for a 2D point-mass hopper on "
-                    "stepping stones and stairs: exact numba step map, polynomial "
-                    "surrogates, SQP on OSQP.")
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
+def _add_run_parser(sub):
+    """The ``run`` subcommand's options."""
     p = sub.add_parser(
         "run", help="traverse a terrain with the receding-horizon planner (the main job)",
         description="Traverse a terrain with the receding-horizon planner: at every apex plan "
-                    "the preview (every admissible number of steps, SQP on OSQP over the step "
-                    "model), check the first step on the exact map, execute it on the exact "
-                    "map, replan. Prints a summary and writes run.json and run.png.")
+                    "the preview (every admissible number of steps, SQP over the step model), "
+                    "check the first step on the nominal exact map, let the plant (the exact "
+                    "map, or a perturbed hopper: see the plant options) execute it, replan. "
+                    "Where no plan's first step passes the check, a safe step is searched on "
+                    "the exact map. Prints a summary and writes run.json and run.png.")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--terrain", choices=("stones", "stairs", "mixed", "flat"), default="mixed",
                      help="generated terrain kind (default mixed)")
     src.add_argument("--terrain-file", help="terrain JSON {blocks: [[x_left, x_right, height]...], length}")
     p.add_argument("--seed", type=int, help="seed of the generated terrain (default 0)")
     p.add_argument("--planner", choices=("surrogate", "exact"), default="surrogate",
-                   help="step model inside the planner (the plant is always the exact map)")
+                   help="step model inside the planner (default surrogate; the check is always "
+                        "the exact map)")
     p.add_argument("--horizon", type=float, default=4.0, help="preview distance (default 4)")
     p.add_argument("--baseline", action="store_true",
                    help="full-horizon optimisation of the whole terrain at once (refining "
@@ -386,6 +382,19 @@ def build_parser():
     _add_common(p)
     _one_line_errors(p)
     p.set_defaults(func=_cmd_run)
+
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="surrogate-hop",
+        description="Fast receding-horizon planning for a 2D point-mass hopper on "
+                    "stepping stones and stairs: exact numba step map, polynomial "
+                    "surrogates, SQP on OSQP.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    _add_run_parser(sub)
 
     p = sub.add_parser(
         "dataset", help="sample the exact step map into an HDF5 dataset",

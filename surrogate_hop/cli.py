@@ -256,17 +256,27 @@ def _degree_range(text):
     return degrees
 
 
-def _number(lo, hi):
-    """An argparse type: a finite float in [lo, hi]."""
+def _bounded(convert, what, lo, hi):
+    """An argparse type: ``convert(text)``, finite and in [lo, hi]."""
     def parse(text):
         try:
-            v = float(text)
+            v = convert(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
         if not (math.isfinite(v) and lo <= v <= hi):
-            raise argparse.ArgumentTypeError(f"must lie in [{lo:g}, {hi:g}], got {text!r}")
+            raise argparse.ArgumentTypeError(f"must lie in [{lo}, {hi}], got {text!r}")
         return v
     return parse
+
+
+def _number(lo, hi):
+    """An argparse type: a finite float in [lo, hi]."""
+    return _bounded(float, "a number", lo, hi)
+
+
+def _whole(lo, hi):
+    """An argparse type: a whole number in [lo, hi]."""
+    return _bounded(int, "a whole number", lo, hi)
 
 
 def _pair(lo, hi):
@@ -279,19 +289,6 @@ def _pair(lo, hi):
             raise argparse.ArgumentTypeError(f"expected A or A,B; got {text!r}")
         values = [one(p) for p in parts]
         return (values[0], values[-1])
-    return parse
-
-
-def _whole(lo, hi):
-    """An argparse type: a whole number in [lo, hi]."""
-    def parse(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"must lie in [{lo}, {hi}], got {text!r}")
-        return v
     return parse
 
 

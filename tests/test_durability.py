@@ -27,6 +27,7 @@ import h5py
 import numpy as np
 import pytest
 
+from hdf5_damage import flip_chunk
 from surrogate_hop import SurrogateHopError, compare, dataset, exact, files, surrogate
 from surrogate_hop.cli import main
 
@@ -359,24 +360,13 @@ def test_a_second_writer_during_a_real_run_is_refused_and_the_first_finishes(tmp
 
 # -- corrupt chunks and damaged files -----------------------------------------------
 
-def flip(path, name, k, offset=40):
-    """Flip a byte inside chunk k of /name on disk; found with h5py's chunk index."""
-    with h5py.File(path, "r") as f:
-        info = f[name].id.get_chunk_info(k)
-    with open(path, "r+b") as fh:
-        fh.seek(info.byte_offset + min(offset, info.size - 8))
-        b = fh.read(1)
-        fh.seek(-1, 1)
-        fh.write(bytes([b[0] ^ 0x5A]))
-
-
 @pytest.mark.parametrize("name", ROWS)
 @pytest.mark.parametrize("k", [0, 7])
 def test_a_corrupt_chunk_is_named_and_recomputed_by_resume(tmp_path, reference, capsys, name, k):
     """Before: --resume called a bit-flipped file complete, and fit crashed on it."""
     path = tmp_path / "flipped.h5"
     shutil.copy(reference, path)
-    flip(path, name, k)
+    flip_chunk(path, name, k, offset=40, mask=0x5A)
     a, b = chunk_of(k)
     with pytest.raises(SurrogateHopError) as exc:
         dataset.load(path)

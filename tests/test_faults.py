@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 import pytest
 
+from hdf5_damage import flip_chunk
 from surrogate_hop import SurrogateHopError, compare, dataset, exact, surrogate
 from surrogate_hop.cli import main
 from surrogate_hop.surrogate.fit import fit_arrays, parse_cells
@@ -74,17 +75,6 @@ def files(tmp_path_factory):
     shutil.copy(shipped, paths["sur_flip"])
     flip_chunk(paths["sur_flip"], "coefficients", 0)
     return paths
-
-
-def flip_chunk(path, name, k, offset=64):
-    """Flip one byte inside chunk k of /name, on disk (past HDF5's own checks)."""
-    with h5py.File(path, "r") as f:
-        info = f[name].id.get_chunk_info(k)
-    with open(path, "r+b") as fh:
-        fh.seek(info.byte_offset + min(offset, info.size - 8))
-        b = fh.read(1)
-        fh.seek(-1, 1)
-        fh.write(bytes([b[0] ^ 0xFF]))
 
 
 def one_line_cli(capsys, argv):

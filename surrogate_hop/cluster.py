@@ -1,0 +1,188 @@
+"""Work on a Dask cluster: a client from ``--workers N`` / ``--scheduler
+ADDRESS``, tasks mapped in order, a clean shutdown.
+
+dask.distributed is optional (``pip install "surrogate-hop[cluster]"``) and
+imported only here, and only when a cluster is asked for: without
+``workers`` and ``scheduler`` everything runs in-process as before.
+
+>>> from surrogate_hop import cluster
+>>> with cluster.connect(workers=2) as client:              # doctest: +SKIP
+...     for i, result, error in cluster.map_ordered(client, fn, items):
+...         ...
+
+Workers compute single-threaded: a LocalCluster has one thread per worker
+process, with NUMBA_NUM_THREADS=1 and OMP_NUM_THREADS=1 in its environment
+(a worker started by hand should be given the same, see docs/cluster.md),
+and the package's tasks call the serial kernels anyway. A worker lost
+mid-task (killed, out of memory) is retried by the scheduler on another
+worker (``distributed.scheduler.allowed-failures``, default 3); a task that
+raises comes back from ``map_ordered`` as its error, the others go on.
+"""
+import contextlib
+import logging
+import uuid
+
+from . import checks
+from .errors import SurrogateHopError
+
+__all__ = ["connect", "map_ordered", "check_options", "WORKER_ENV", "TaskFailed"]
+
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
+              "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+MAX_WORKERS = 1024
+CONNECT_TIMEOUT = "20s"
+INSTALL_HINT = "pip install \"surrogate-hop[cluster]\" (or \"dask[distributed]>=2024.1\")"
+
+
+class TaskFailed(Exception):
+    """A task that raised (or whose workers kept dying): ``label`` names
+    the chunk or run, ``error`` is the task's exception."""
+
+    def __init__(self, label, error):
+        self.label = label
+        self.error = error
+        super().__init__(f"{label}: {type(error).__name__}: {error}")
+
+
+def _distributed(option):
+    try:
+        import distributed
+    except ImportError:
+        raise SurrogateHopError(f"{option} needs dask.distributed, which is not installed: "
+                                f"{INSTALL_HINT}") from None
+    return distributed
+
+
+def check_options(workers=None, scheduler=None):
+    """``(workers, scheduler)`` checked: at most one, workers a whole number
+    from 1 to MAX_WORKERS, scheduler a non-empty address; SurrogateHopError
+    otherwise. Also that dask.distributed is installed if either is given."""
+    if workers is not None and scheduler is not None:
+        raise SurrogateHopError("--workers starts a local cluster and --scheduler uses a "
+                                "running one: give one of them")
+    if workers is not None:
+        workers = checks.whole_number(workers, "workers", 1, MAX_WORKERS,
+                                      hint="worker processes of the local cluster")
+        _distributed("--workers")
+    if scheduler is not None:
+        if not isinstance(scheduler, str) or not scheduler.strip():
+            raise SurrogateHopError(f"--scheduler needs an address like tcp://host:8786, got "
+                                    f"{scheduler!r}")
+        scheduler = scheduler.strip()
+        _distributed("--scheduler")
+    return workers, scheduler
+
+
+@contextlib.contextmanager
+def connect(workers=None, scheduler=None, *, client=None, quiet=True):
+    """A dask.distributed Client for the options, closed on exit; None when
+    neither is given (run in-process).
+
+    Parameters
+    ----------
+    workers : int, optional
+        Start a LocalCluster of this many single-threaded worker processes
+        (stopped on exit, Ctrl-C included).
+    scheduler : str, optional
+        Address of a running scheduler (``tcp://host:8786``); the cluster
+        is left running.
+    client : distributed.Client, optional
+        Use this client as it is (not closed on exit).
+    quiet : bool
+        Keep the cluster's logs below errors.
+    """
+    if client is not None:
+        yield client
+        return
+    workers, scheduler = check_options(workers, scheduler)
+    if workers is None and scheduler is None:
+        yield None
+        return
+    distributed = _distributed("--workers" if workers is not None else "--scheduler")
+    cluster = None
+    level = logging.ERROR if quiet else logging.WARNING
+    try:
+        if scheduler is not None:
+            try:
+                c = distributed.Client(scheduler, timeout=CONNECT_TIMEOUT)
+            except (OSError, TimeoutError) as exc:
+                raise SurrogateHopError(f"cannot reach the scheduler at {scheduler} "
+                                        f"({type(exc).__name__}: {exc}); is it running?") from None
+        else:
+            cluster = distributed.LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True,
+                env=dict(WORKER_ENV), dashboard_address=None, silence_logs=level)
+            c = distributed.Client(cluster)
+    except BaseException:
+        if cluster is not None:
+            _quietly(cluster.close)
+        raise
+    try:
+        yield c
+    finally:
+        _quietly(c.close)
+        if cluster is not None:
+            _quietly(cluster.close)
+
+
+def _quietly(close):
+    with contextlib.suppress(Exception):
+        close()
+
+
+def map_ordered(client, fn, items, *, labels=None, window=None, stop=None, poll=0.25,
+                pure=False):
+    """Run ``fn(item)`` for every item on the cluster; yield ``(i, result,
+    error)`` in item order as each comes (error None, or a TaskFailed
+    naming the item, result then None).
+
+    At most ``window`` tasks are in flight (default: twice the cluster's
+    threads plus 2), so results are held only briefly. ``stop``, a callable,
+    is polled every ``poll`` seconds while waiting: when it returns True the
+    tasks still pending are cancelled and KeyboardInterrupt is raised. On
+    any exit (Ctrl-C, an error of the caller, the generator closed) the
+    pending tasks are cancelled.
+    """
+    distributed = _distributed("a cluster")
+    items = list(items)
+    labels = list(labels) if labels is not None else [f"task {i}" for i in range(len(items))]
+    if window is None:
+        try:
+            threads = sum(client.nthreads().values())
+        except Exception:  # noqa: BLE001 - a cluster still starting: a small window
+            threads = 1
+        window = 2 * max(threads, 1) + 2
+    pending = {}
+    nxt = 0
+    run_id = uuid.uuid4().hex[:12]
+    try:
+        for i in range(len(items)):
+            while nxt < len(items) and nxt < i + window:
+                # pure=False: a retried run is a new task, never a cached result
+                pending[nxt] = client.submit(fn, items[nxt], pure=pure,
+                                             key=f"{_name(fn)}-{run_id}-{nxt}")
+                nxt += 1
+            fut = pending[i]
+            while True:
+                try:
+                    distributed.wait(fut, timeout=poll)
+                    break
+                except TimeoutError:
+                    if stop is not None and stop():
+                        raise KeyboardInterrupt from None
+            del pending[i]
+            try:
+                result = fut.result()
+            except Exception as exc:  # noqa: BLE001 - reported, the others go on
+                yield i, None, TaskFailed(labels[i], exc)
+            else:
+                yield i, result, None
+            finally:
+                fut.release()
+    finally:
+        if pending:
+            _quietly(lambda: client.cancel(list(pending.values())))
+
+
+def _name(fn):
+    return getattr(fn, "__name__", type(fn).__name__).replace("_", "-")

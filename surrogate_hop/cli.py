@@ -20,6 +20,16 @@ def _add_common(p):
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _add_cluster(p, what):
+    g = p.add_argument_group("cluster", f"compute {what} on a Dask cluster (needs "
+                             "'pip install \"surrogate-hop[cluster]\"'; see docs/cluster.md)")
+    g = g.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=_whole(1, 1024), metavar="N",
+                   help="start a local cluster of N single-threaded worker processes")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="use the running cluster of this scheduler, e.g. tcp://host:8786")
+
+
 def _user_errors(cmd):
     """A subcommand whose operating-system and memory errors are one-line errors
     too (SurrogateHopError, which ``main`` prints), not tracebacks."""
@@ -178,7 +188,8 @@ def _cmd_dataset(args):
     info = dataset.generate(
         args.out, n=args.n, seed=args.seed, sampler=args.sampler, box=box,
         beta=args.beta, rtol=args.rtol, atol=args.atol, chunk_size=args.chunk,
-        resume=args.resume, force=args.force, progress=not args.quiet)
+        resume=args.resume, force=args.force, progress=not args.quiet,
+        workers=args.workers, scheduler=args.scheduler)
     print(info.summary())
     return 0
 
@@ -208,6 +219,8 @@ def _cmd_compare(args):
                                 "stones:0 stairs:1") from None
     # before any work: the step-map table alone takes seconds, the runs minutes
     terrains, replans = compare.check_arguments(terrains, args.scipy_replans)
+    from . import cluster
+    cluster.check_options(args.workers, args.scheduler)
     out = files.output_folder(args.out, "compare output")
     try:
         os.makedirs(out, exist_ok=True)
@@ -230,7 +243,8 @@ def _cmd_compare(args):
             bar.set_description(msg)
 
     try:
-        result = compare.compare(terrains, replans, progress=progress)
+        result = compare.compare(terrains, replans, progress=progress, workers=args.workers,
+                                 scheduler=args.scheduler)
     finally:
         if bar is not None:
             bar.update(bar.total - bar.n)
@@ -411,6 +425,7 @@ def build_parser():
                    "that fail their checksum are computed again)")
     p.add_argument("--force", action="store_true", help="overwrite an existing file (refused "
                    "while another process writes it)")
+    _add_cluster(p, "the chunks (this process writes the file, as without a cluster)")
     _add_common(p)
     _one_line_errors(p)
     p.set_defaults(func=_cmd_dataset)
@@ -447,6 +462,7 @@ def build_parser():
     p.add_argument("--scipy-replans", type=int, default=2,
                    help="plain-scipy replans to time, each several seconds (default 2; 0 skips)")
     p.add_argument("--out", default="compare", help="output folder (default ./compare)")
+    _add_cluster(p, "the whole runs (one task per run)")
     _add_common(p)
     _one_line_errors(p)
     p.set_defaults(func=_cmd_compare)

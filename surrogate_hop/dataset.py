@@ -75,7 +75,8 @@ from . import __version__
 from . import checks, exact, files
 from .errors import SurrogateHopError
 
-__all__ = ["Box", "DEFAULT_BOX", "parse_box", "design", "generate", "DatasetInfo",
+__all__ = ["Box", "DEFAULT_BOX", "parse_box", "design", "generate", "compute_chunk",
+           "DatasetInfo",
            "load", "Dataset", "read_attrs", "SAMPLERS", "SAMPLING_COORDINATES",
            "INPUT_COLUMNS", "OUTPUT_COLUMNS", "STANCE_COLUMNS", "FORMAT",
            "FORMAT_VERSION", "NOT_COMPUTED"]
@@ -401,6 +402,62 @@ def design(n, seed=0, sampler="sobol", *, start=0, stop=None):
 # Writer
 # ---------------------------------------------------------------------------
 
+def compute_chunk(k, n, *, seed=0, sampler="sobol", box=None, beta=exact.BETA,
+                  rtol=exact.RTOL, atol=exact.ATOL, chunk_size=8192, U=None,
+                  parallel=True):
+    """Chunk k of the dataset ``generate`` writes with these options: the
+    unit of work of a dataset, for a cluster (``generate(..., workers=N)``)
+    or a user's own Dask or Ray code.
+
+    Any chunk is computed on its own and equals the same chunk of an
+    in-process run byte for byte (the serial and the parallel kernel
+    compute every row alike). Pure: it reads and writes no file.
+
+    Parameters
+    ----------
+    k : int
+        Chunk number, 0 <= k < ceil(n / chunk_size); rows k c .. min(n, (k+1) c) - 1.
+    n, seed, sampler, box, beta, rtol, atol, chunk_size
+        As for ``generate``.
+    U : array_like, shape (rows, 5), optional
+        The chunk's design rows, if the caller drew them (a Latin hypercube
+        is drawn whole, once: pass ``design(n, seed, "lhs")[a:b]``); default
+        drawn here (Sobol: from the seed alone; LHS: the whole design).
+    parallel : bool
+        Over all cores (numba prange) or on one thread (what a worker of a
+        cluster should do).
+
+    Returns
+    -------
+    dict
+        ``chunk`` (k), ``rows`` ((a, b)), and the row arrays ``inputs``
+        (b - a, 5), ``outputs`` (b - a, 4), ``status`` int8 (b - a,),
+        ``stance`` (b - a, 6), as written to the file.
+    """
+    settings = _settings(n, seed, sampler, box, beta, rtol, atol, chunk_size)
+    n, chunk_size = settings["n"], settings["chunk_size"]
+    k = checks.whole_number(k, "chunk", 0, -(-n // chunk_size) - 1,
+                            hint="the chunk number")
+    a, b = _chunk_rows(k, n, chunk_size)
+    if U is None:
+        U = design(n, settings["seed"], settings["sampler"], start=a, stop=b) \
+            if settings["sampler"] == "sobol" else design(n, settings["seed"], "lhs")[a:b]
+    else:
+        U = _as_rows(U, "U")
+        if U.shape[0] != b - a:
+            raise SurrogateHopError(f"chunk {k} has {b - a} rows, got U of {U.shape[0]}")
+    Q = settings["box"].to_inputs(U)
+    F, status = exact.step_flat_batch(Q, settings["beta"], settings["rtol"], settings["atol"],
+                                      full=True, parallel=checks.flag(parallel, "parallel"))
+    return {"chunk": k, "rows": (a, b), "inputs": Q, "outputs": F[:, _OUTPUT_INDEX],
+            "status": status.astype(np.int8), "stance": F[:, _STANCE_INDEX]}
+
+
+def _chunk_on_worker(task):
+    """compute_chunk on one thread, for a cluster's worker: task is (k, kwargs)."""
+    k, kwargs = task
+    return compute_chunk(k, parallel=False, **kwargs)
+
 @dataclass
 class DatasetInfo:
     """What ``generate`` did.
@@ -470,7 +527,8 @@ class DatasetInfo:
 
 def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.BETA,
              rtol=exact.RTOL, atol=exact.ATOL, chunk_size=8192, resume=False,
-             force=False, progress=True):
+             force=False, progress=True, workers=None, scheduler=None, client=None,
+             _task=None):
     """Sample the exact flat-contact step map into an HDF5 file, chunk by chunk.
 
     The file is created whole first (every chunk allocated, filled with NaN
@@ -521,6 +579,20 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
         Overwrite an existing file.
     progress : bool
         Show a progress bar (rows/s) on stderr.
+    workers : int, optional
+        Compute the chunks on a local Dask cluster of this many
+        single-threaded worker processes (``cluster.connect``), started
+        once the file is open and stopped before returning.
+    scheduler : str, optional
+        Compute them on the running cluster of this scheduler address.
+    client : distributed.Client, optional
+        Compute them with this client (left open).
+
+    On a cluster every chunk to do is a task (``compute_chunk``) and this
+    process writes the results in chunk order as they come, exactly as an
+    in-process run does: same file, same checks, same resume. A task that
+    fails is named and the other chunks are still written; the call then
+    raises SurrogateHopError with the resume command.
 
     Returns
     -------
@@ -552,6 +624,10 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
     if path.exists() and not (resume or force):
         raise SurrogateHopError(f"{shown} exists; use --force to overwrite it or "
                                 "--resume to complete it")
+    from . import cluster
+    on_cluster = client is not None or workers is not None or scheduler is not None
+    if client is None:
+        workers, scheduler = cluster.check_options(workers, scheduler)
     # Loads the compiled kernel, so that the progress bar times the work only.
     exact.step_flat_batch(np.empty((0, 5)), settings["beta"], settings["rtol"],
                           settings["atol"], full=True)
@@ -585,33 +661,42 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
                 bar = tqdm(total=n, initial=int(_row_mask(done, n, chunk_size).sum()),
                            unit="rows", unit_scale=True, desc="dataset", file=sys.stderr,
                            disable=not progress, dynamic_ncols=True, smoothing=0.1)
-            for k in todo:
-                a, b = _chunk_rows(k, n, chunk_size)
-                t0 = time.perf_counter()
-                U = U_all[a:b] if U_all is not None else design(
-                    n, settings["seed"], "sobol", start=a, stop=b)
-                Q = box.to_inputs(U)
-                F, status = exact.step_flat_batch(Q, settings["beta"], settings["rtol"],
-                                                  settings["atol"], full=True, parallel=True)
-                rows = {"inputs": Q, "outputs": F[:, _OUTPUT_INDEX],
-                        "status": status.astype(np.int8), "stance": F[:, _STANCE_INDEX]}
-                with _writing():
-                    _write_chunk(f, a, b, rows)
-                    _sync(f)
-                    problem = _chunk_problem(f, a, b, rows)
-                    if problem:
-                        raise _WriteCheckFailed(problem)
-                    # Marked only once the rows are on disk and read back: a
-                    # kill or a failed write before this line leaves the chunk
-                    # to be recomputed, never half-trusted.
-                    _mark_done(f, k)
-                    _sync(f)
-                done[k] = True
-                t_compute += time.perf_counter() - t0
-                n_computed += b - a
-                bar.update(b - a)
-                if stop.requested:
-                    raise KeyboardInterrupt
+            failed = []
+            with contextlib.ExitStack() as stack:
+                if len(todo):
+                    chunks = _chunks_in_process(todo, settings, U_all)
+                    if on_cluster:
+                        c = stack.enter_context(cluster.connect(workers, scheduler,
+                                                                client=client))
+                        if stop.requested:
+                            raise KeyboardInterrupt
+                        chunks = _chunks_on_cluster(c, todo, settings, U_all,
+                                                    _task or _chunk_on_worker, stop)
+                        stack.callback(chunks.close)   # cancels its tasks still pending
+                    t0 = time.perf_counter()
+                    for k, rows, error in chunks:
+                        if error is not None:
+                            failed.append((int(k), error))
+                            bar.write(f"surrogate-hop dataset: {error}", file=sys.stderr)
+                            continue
+                        a, b = rows["rows"]
+                        with _writing():
+                            _write_chunk(f, a, b, rows)
+                            _sync(f)
+                            problem = _chunk_problem(f, a, b, rows)
+                            if problem:
+                                raise _WriteCheckFailed(problem)
+                            # Marked only once the rows are on disk and read back: a
+                            # kill or a failed write before this line leaves the chunk
+                            # to be recomputed, never half-trusted.
+                            _mark_done(f, k)
+                            _sync(f)
+                        done[k] = True
+                        n_computed += b - a
+                        bar.update(b - a)
+                        if stop.requested:
+                            raise KeyboardInterrupt
+                    t_compute = time.perf_counter() - t0
             k = None
             with _writing():
                 complete = bool(np.asarray(f["chunk_done"][:], dtype=bool).all())
@@ -628,12 +713,55 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
             if bar is not None:
                 bar.close()
             _close(f)
+    if failed:
+        raise _cluster_failure(shown, settings, failed, done)
     # A signal that came after the last chunk stops nothing: the work is done.
     return DatasetInfo(
         path=shown, n=n, n_done=int(rows_done.sum()), complete=complete, status_counts=counts,
         elapsed=time.perf_counter() - t_start,
         rows_per_second=n_computed / t_compute if n_computed else float("nan"),
         n_computed=n_computed, settings=settings, repaired=repaired)
+
+
+def _chunks_in_process(todo, settings, U_all):
+    """(k, rows, None) for every chunk to do, computed here over all cores."""
+    kwargs = _chunk_kwargs(settings)
+    for k in todo:
+        a, b = _chunk_rows(k, settings["n"], settings["chunk_size"])
+        yield k, compute_chunk(k, U=None if U_all is None else U_all[a:b], **kwargs), None
+
+
+def _chunks_on_cluster(client, todo, settings, U_all, task, stop):
+    """(k, rows, error) for every chunk to do, in chunk order, each computed
+    by a task on the cluster; error is a cluster.TaskFailed naming the chunk."""
+    from . import cluster
+    kwargs = _chunk_kwargs(settings)
+    n, chunk_size = settings["n"], settings["chunk_size"]
+    tasks, labels = [], []
+    for k in todo:
+        a, b = _chunk_rows(k, n, chunk_size)
+        kw = dict(kwargs, U=U_all[a:b]) if U_all is not None else kwargs
+        tasks.append((int(k), kw))
+        labels.append(f"chunk {int(k)} (rows {a}-{b - 1})")
+    for i, rows, error in cluster.map_ordered(client, task, tasks, labels=labels,
+                                              stop=lambda: stop.requested):
+        yield todo[i], rows, error
+
+
+def _chunk_kwargs(settings):
+    return {key: settings[key] for key in ("n", "seed", "sampler", "box", "beta", "rtol",
+                                           "atol", "chunk_size")}
+
+
+def _cluster_failure(path, settings, failed, done):
+    """The one-line error of chunks that failed on a cluster."""
+    n, chunk_size = settings["n"], settings["chunk_size"]
+    first = failed[0][1]
+    more = f" and {len(failed) - 1} more chunk{'s' * (len(failed) > 2)}" if len(failed) > 1 else ""
+    return SurrogateHopError(
+        f"{path}: {first}{more} failed on the cluster; the other chunks are written and "
+        f"the file holds {int(_row_mask(done, n, chunk_size).sum())} of {n} rows; continue "
+        "it with: " + _resume_command(path, settings))
 
 
 class _WriteCheckFailed(Exception):

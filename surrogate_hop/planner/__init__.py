@@ -14,6 +14,7 @@
 - ``options.py``   the planner's settings a user tunes (back-offs, recovery);
 - ``model.py``     the step models: surrogate and exact map;
 - ``receding.py``  the loop over apexes and the run record;
+- ``spec.py``      a run as a picklable unit of work (RunSpec), sweeps on a cluster;
 - ``baseline.py``  the full-horizon baseline (one NLP over the whole terrain).
 """
 from .baseline import run_baseline
@@ -21,6 +22,7 @@ from .nlp import Limits
 from .options import PlannerOptions
 from .plant import Plant
 from .receding import RunResult, make_model, run, warm_up
+from .spec import RunSpec, SweepResult, run_all
 
-__all__ = ["Limits", "Plant", "PlannerOptions", "RunResult", "make_model", "run",
-           "run_baseline", "warm_up"]
+__all__ = ["Limits", "Plant", "PlannerOptions", "RunResult", "RunSpec", "SweepResult",
+           "make_model", "run", "run_all", "run_baseline", "warm_up"]

@@ -1,6 +1,7 @@
 """Benchmark: closed-loop robustness, the planner on a plant that is not its model.
 
     python bench/robustness.py [--seeds 0 1 ... 9] [--noise-seeds 0 1 2 3] [--workers 2]
+    python bench/robustness.py --scheduler tcp://host:8786
     python bench/robustness.py --only noise --json robustness.json
 
 For every terrain (stones, stairs and mixed, the seeds given) and every
@@ -10,12 +11,18 @@ forces and its executed leg angle scaled, and pushes on xd at the sixth
 apex of the unperturbed run. Prints one row per perturbation (runs that
 arrived, runs that needed a recovery step, how the others stopped, mean
 MCOT of the arrived) as markdown; --json writes every run.
+
+--workers N (a local Dask cluster of N single-threaded workers) or
+--scheduler ADDRESS (a running one) runs one task per run
+(planner.RunSpec); without either the runs go one after another here. A
+run that fails is named and left out of the table, and the script then
+exits non-zero.
 """
 import argparse
 import json
-import multiprocessing
 import os
 import platform
+import sys
 import time
 from collections import Counter
 
@@ -29,45 +36,52 @@ ANGLE_SCALE = (0.97, 1.03)
 PUSHES = (-0.5, -0.3, 0.3, 0.5)
 PUSH_APEX = 6            # the push comes at this apex of the unperturbed run
 
-_MODEL = None
+
+def spec_of(task):
+    """A task (group, label, kind, seed, plant fields, options fields) as
+    the planner.RunSpec that runs it."""
+    from surrogate_hop import planner
+    group, label, kind, seed, plant, options = task
+    return planner.RunSpec(terrain=kind, seed=seed, plant=planner.Plant(**plant),
+                           options=planner.PlannerOptions(**options),
+                           label=f"run {kind} seed {seed}, {label}")
 
 
-def _model():
-    global _MODEL
-    if _MODEL is None:
-        from surrogate_hop import planner
-        _MODEL = planner.make_model("surrogate")
-        planner.warm_up(_MODEL)
-    return _MODEL
+def summarize(task, r):
+    """A task's run record -> its summary row."""
+    group, label, kind, seed, plant, options = task
+    steps = r["steps"]
+    return {"group": group, "label": label, "kind": kind, "seed": seed, "plant": plant,
+            "success": bool(r["success"]), "status": r["status"],
+            "detail": r["status_detail"],
+            "steps": len(steps), "mcot": r["mcot"] if r["success"] else None,
+            "recoveries": r["counters"]["recoveries"],
+            # stopped at the apex right after a disturbance of 0.1 or more in
+            # xd or y: the disturbance itself left no safe step
+            "stopped_after_kick": bool(steps and not r["success"]
+                                       and max(map(abs, steps[-1]["disturbance"])) >= 0.1),
+            "push_x": steps[min(PUSH_APEX, len(steps) - 1)]["apex"][0] if steps else 0.0,
+            "plan_times_s": [float(s["plan_time_s"]) for s in steps
+                             if s["plan_time_s"] is not None]}
 
 
 def run_one(task):
-    """One run: (group, label, kind, seed, plant fields, options fields) ->
+    """One run here: (group, label, kind, seed, plant fields, options fields) ->
     its summary."""
-    from surrogate_hop import planner
-    from surrogate_hop.terrain import Terrain
-    group, label, kind, seed, plant, options = task
-    terr = Terrain.generate(kind, seed=seed)
-    r = planner.run(terr, planner=_model(), plant=planner.Plant(**plant),
-                    options=planner.PlannerOptions(**options))
-    return {"group": group, "label": label, "kind": kind, "seed": seed, "plant": plant,
-            "success": bool(r.success), "status": r.status, "detail": r.status_detail,
-            "steps": len(r.steps), "mcot": r.mcot if r.success else None,
-            "recoveries": r.counters["recoveries"],
-            # stopped at the apex right after a disturbance of 0.1 or more in
-            # xd or y: the disturbance itself left no safe step
-            "stopped_after_kick": bool(r.steps and not r.success
-                                       and max(map(abs, r.steps[-1]["disturbance"])) >= 0.1),
-            "push_x": r.steps[min(PUSH_APEX, len(r.steps) - 1)]["apex"][0] if r.steps else 0.0,
-            "plan_times_s": [float(t) for t in r.plan_times()]}
+    return summarize(task, spec_of(task).execute())
 
 
-def _map(tasks, workers):
-    if workers <= 1:
-        return [run_one(t) for t in tasks]
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(workers) as pool:
-        return pool.map(run_one, tasks, chunksize=4)
+FAILED = []     # (task, error) of the runs that raised
+
+
+def _map(tasks, workers=None, scheduler=None):
+    """The summaries of the tasks that ran, in task order (one Dask task per
+    run with workers or scheduler); the failed ones are named on stderr and
+    kept in FAILED."""
+    from surrogate_hop.planner import run_all
+    sweep = run_all([spec_of(t) for t in tasks], workers=workers, scheduler=scheduler)
+    FAILED.extend((tasks[i], err) for i, err in sweep.failures)
+    return [summarize(t, r) for t, r in zip(tasks, sweep.records) if r is not None]
 
 
 def tasks_for(groups, terrains, noise_seeds, push_x, options):
@@ -108,7 +122,9 @@ def main():
     ap.add_argument("--noise-seeds", type=int, nargs="+", default=[0, 1, 2, 3])
     ap.add_argument("--only", nargs="+", default=["nominal", "noise", "beta", "force", "angle",
                                                    "push"])
-    ap.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    ap.add_argument("--workers", type=int, help="run on a local Dask cluster of N workers "
+                    "(default: one run after another in this process)")
+    ap.add_argument("--scheduler", help="run on the Dask cluster of this scheduler address")
     ap.add_argument("--json", help="write every run here")
     ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
                     help="a PlannerOptions field for every run, e.g. foothold_backoff=0.1 "
@@ -117,15 +133,20 @@ def main():
     options = dict(_option(o) for o in args.option)
     terrains = [(k, s) for k in KINDS for s in args.seeds]
     t0 = time.perf_counter()
-    nominal = _map([("nominal", "none", k, s, {}, options) for k, s in terrains], args.workers)
+    nominal = _map([("nominal", "none", k, s, {}, options) for k, s in terrains],
+                   args.workers, args.scheduler)
     push_x = {(r["kind"], r["seed"]): r["push_x"] for r in nominal}
-    results = nominal + _map(tasks_for(args.only, terrains, args.noise_seeds, push_x, options),
-                             args.workers)
+    # a terrain whose nominal run failed has no push position: no push runs
+    groups = [g for g in args.only if g != "push" or len(push_x) == len(terrains)]
+    results = nominal + _map(tasks_for(groups, terrains, args.noise_seeds, push_x, options),
+                             args.workers, args.scheduler)
     if options:
         print(f"options: {options}")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, "
           f"python {platform.python_version()}; {len(results)} runs in "
-          f"{time.perf_counter() - t0:.0f} s with {args.workers} worker(s)")
+          f"{time.perf_counter() - t0:.0f} s "
+          + (f"with {args.workers} Dask worker(s)" if args.workers else
+             f"on the Dask cluster at {args.scheduler}" if args.scheduler else "in this process"))
     print()
     print("| perturbation of the plant | arrived | with a recovery | how the others stopped "
           "| mean MCOT (arrived) |")
@@ -147,6 +168,10 @@ def main():
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=1)
+    for task, err in FAILED:
+        print(f"failed: {err}", file=sys.stderr)
+    if FAILED:
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

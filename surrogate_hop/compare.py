@@ -21,7 +21,6 @@ import numpy as np
 from . import checks, dataset, exact, files, surrogate
 from .errors import SurrogateHopError
 from .exact import reference
-from .planner import make_model, run, warm_up
 from .planner.horizon import HorizonPlanner
 from .planner.model import ExactModel, to_inputs
 from .planner.nlp import Limits
@@ -117,26 +116,42 @@ def step_map_table(n=4096, n_scipy=200, progress=print):
     return rows
 
 
-def runs_table(terrains=DEFAULT_TERRAINS, progress=print):
-    """Whole runs, surrogate planner against exact-map planner."""
+def runs_table(terrains=DEFAULT_TERRAINS, progress=print, *, workers=None, scheduler=None,
+               client=None):
+    """Whole runs, surrogate planner against exact-map planner: one
+    ``planner.RunSpec`` per (terrain, planner), in this process or one task
+    each on a Dask cluster (``workers``, ``scheduler`` or ``client``; the
+    replan times are then those of the workers). A run that fails is named
+    and the others complete; then SurrogateHopError names the failed runs."""
+    from .planner import RunSpec, run_all
+    specs = [RunSpec(terrain=kind, seed=seed, planner=planner,
+                     label=f"run {kind} seed {seed} with the {planner} planner")
+             for kind, seed in terrains for planner in ("surrogate", "exact")]
+    if specs:
+        progress(specs[0].label)
+
+    def done(i, spec, record):
+        if i + 1 < len(specs):
+            progress(specs[i + 1].label)
+
+    sweep = run_all(specs, workers=workers, scheduler=scheduler, client=client,
+                    progress=done, stop_on_error=True)
+    sweep.raise_failures()
     rows = []
-    models = {name: make_model(name) for name in ("surrogate", "exact")}
-    for model in models.values():
-        warm_up(model)      # kernels loaded before the first timed replan
-    for kind, seed in terrains:
-        terr = Terrain.generate(kind, seed=seed)
-        for planner in ("surrogate", "exact"):
-            progress(f"run {kind} seed {seed} with the {planner} planner")
-            r = run(terr, planner=models[planner])
-            t = r.plan_times()
-            rows.append({"terrain": kind, "seed": seed, "planner": planner,
-                         "replan_times_s": [float(v) for v in t],
-                         "arrived": bool(r.success), "status": r.status, "steps": len(r.steps),
-                         "mcot": r.mcot, "replan_median_s": float(np.median(t)),
-                         "replan_p99_s": float(np.percentile(t, 99)),
-                         "repairs": r.counters["repairs"],
-                         "exact_steps_per_replan": (r.counters["exact_evaluations_planning"]
-                                                    + r.counters["exact_evaluations_check"]) / max(len(r.steps), 1)})
+    for spec, r in zip(specs, sweep.records):
+        t = [s["plan_time_s"] for s in r["steps"] if s["plan_time_s"] is not None]
+        c = r["counters"]
+        rows.append({"terrain": spec.terrain, "seed": spec.seed, "planner": spec.planner,
+                     "replan_times_s": [float(v) for v in t],
+                     "arrived": bool(r["success"]), "status": r["status"],
+                     "steps": len(r["steps"]),
+                     "mcot": math.nan if r["mcot"] is None else r["mcot"],
+                     "replan_median_s": float(np.median(t)),
+                     "replan_p99_s": float(np.percentile(t, 99)),
+                     "repairs": c["repairs"],
+                     "exact_steps_per_replan": (c["exact_evaluations_planning"]
+                                                + c["exact_evaluations_check"])
+                     / max(len(r["steps"]), 1)})
     exact_rows = {(r["terrain"], r["seed"]): r for r in rows if r["planner"] == "exact"}
     for r in rows:
         ref = exact_rows[(r["terrain"], r["seed"])]
@@ -271,12 +286,19 @@ def task_count(terrains, scipy_replan_count):
     return 2 + 2 * len(terrains) + scipy_replan_count
 
 
-def compare(terrains=DEFAULT_TERRAINS, scipy_replan_count=SCIPY_REPLANS, progress=print):
+def compare(terrains=DEFAULT_TERRAINS, scipy_replan_count=SCIPY_REPLANS, progress=print, *,
+            workers=None, scheduler=None, client=None):
     """All three tables as one dict (see the module docstring); ``progress``
-    is called with a message as each task starts (:func:`task_count`)."""
+    is called with a message as each task starts (:func:`task_count`). With
+    ``workers``, ``scheduler`` or ``client`` the whole runs are Dask tasks
+    (``runs_table``); the step map and plain-scipy timings stay here."""
+    from . import cluster
     terrains, scipy_replan_count = check_arguments(terrains, scipy_replan_count)
+    if client is None:
+        cluster.check_options(workers, scheduler)
     step_map = step_map_table(progress=progress)
-    runs = runs_table(terrains, progress=progress)
+    runs = runs_table(terrains, progress=progress, workers=workers, scheduler=scheduler,
+                      client=client)
     return {"step_map": step_map, "runs": runs, "runs_summary": runs_summary(runs),
             "scipy_replans": scipy_replans(scipy_replan_count, progress=progress) if scipy_replan_count else []}
 

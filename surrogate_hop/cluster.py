@@ -109,9 +109,15 @@ def connect(workers=None, scheduler=None, *, client=None, quiet=True):
                 raise SurrogateHopError(f"cannot reach the scheduler at {scheduler} "
                                         f"({type(exc).__name__}: {exc}); is it running?") from None
         else:
-            cluster = distributed.LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True,
-                env=dict(WORKER_ENV), dashboard_address=None, silence_logs=level)
+            import dask
+            # No queuing on the scheduler: map_ordered's window already bounds
+            # the tasks in flight, and a worker that holds its next task starts
+            # it at once instead of after a round trip to the scheduler (on a
+            # busy machine that round trip cost a fifth of the throughput).
+            with dask.config.set({"distributed.scheduler.worker-saturation": float("inf")}):
+                cluster = distributed.LocalCluster(
+                    n_workers=workers, threads_per_worker=1, processes=True,
+                    env=dict(WORKER_ENV), dashboard_address=None, silence_logs=level)
             c = distributed.Client(cluster)
     except BaseException:
         if cluster is not None:
@@ -130,8 +136,7 @@ def _quietly(close):
         close()
 
 
-def map_ordered(client, fn, items, *, labels=None, window=None, stop=None, poll=0.25,
-                pure=False):
+def map_ordered(client, fn, items, *, labels=None, window=None, stop=None, poll=0.25):
     """Run ``fn(item)`` for every item on the cluster; yield ``(i, result,
     error)`` in item order as each comes (error None, or a TaskFailed
     naming the item, result then None).
@@ -152,36 +157,64 @@ def map_ordered(client, fn, items, *, labels=None, window=None, stop=None, poll=
         except Exception:  # noqa: BLE001 - a cluster still starting: a small window
             threads = 1
         window = 2 * max(threads, 1) + 2
-    pending = {}
-    nxt = 0
     run_id = uuid.uuid4().hex[:12]
+    # Results are gathered in the background as tasks finish (as_completed
+    # with results), not fetched one round trip at a time.
+    done = distributed.as_completed(with_results=True, raise_errors=False)
+    index = {}        # future key -> item number
+    futures = {}      # item number -> future, in flight or not yet yielded
+    ready = {}        # item number -> (result, error), finished, waiting for its turn
+    nxt = 0
+
+    def submit_up_to(limit):
+        nonlocal nxt
+        while nxt < len(items) and nxt < limit:
+            # pure=False: a retried run is a new task, never a cached result
+            fut = client.submit(fn, items[nxt], pure=False,
+                                key=f"{_name(fn)}-{run_id}-{nxt}")
+            index[fut.key] = nxt
+            futures[nxt] = fut
+            done.add(fut)
+            nxt += 1
+
     try:
         for i in range(len(items)):
-            while nxt < len(items) and nxt < i + window:
-                # pure=False: a retried run is a new task, never a cached result
-                pending[nxt] = client.submit(fn, items[nxt], pure=pure,
-                                             key=f"{_name(fn)}-{run_id}-{nxt}")
-                nxt += 1
-            fut = pending[i]
-            while True:
-                try:
-                    distributed.wait(fut, timeout=poll)
-                    break
-                except TimeoutError:
+            submit_up_to(i + window)
+            while i not in ready:
+                batch = done.next_batch(block=False)
+                if not batch:
                     if stop is not None and stop():
-                        raise KeyboardInterrupt from None
-            del pending[i]
-            try:
-                result = fut.result()
-            except Exception as exc:  # noqa: BLE001 - reported, the others go on
-                yield i, None, TaskFailed(labels[i], exc)
-            else:
-                yield i, result, None
-            finally:
-                fut.release()
+                        raise KeyboardInterrupt
+                    _wait_for_one(done, poll)
+                    continue
+                for fut, result in batch:
+                    j = index.pop(fut.key)
+                    if fut.status == "finished":
+                        ready[j] = (result, None)
+                    else:        # "error", or "cancelled" by someone else
+                        try:
+                            exc = fut.exception()
+                        except Exception as e:  # noqa: BLE001 - cancelled: no exception
+                            exc = e
+                        ready[j] = (None, TaskFailed(labels[j], exc))
+            result, error = ready.pop(i)
+            futures.pop(i).release()
+            yield i, result, error
     finally:
-        if pending:
-            _quietly(lambda: client.cancel(list(pending.values())))
+        if futures:
+            _quietly(lambda: client.cancel(list(futures.values())))
+
+
+def _wait_for_one(done, timeout):
+    """Block until ``done`` (an as_completed) may have a result, at most timeout s."""
+    cond = getattr(done, "thread_condition", None)
+    if cond is None:
+        import time
+        time.sleep(min(timeout, 0.005))
+        return
+    with cond:
+        if not done.has_ready():
+            cond.wait(timeout=timeout)
 
 
 def _name(fn):

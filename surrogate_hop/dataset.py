@@ -628,9 +628,10 @@ def generate(path, n=200_000, *, seed=0, sampler="sobol", box=None, beta=exact.B
     on_cluster = client is not None or workers is not None or scheduler is not None
     if client is None:
         workers, scheduler = cluster.check_options(workers, scheduler)
-    # Loads the compiled kernel, so that the progress bar times the work only.
-    exact.step_flat_batch(np.empty((0, 5)), settings["beta"], settings["rtol"],
-                          settings["atol"], full=True)
+    if not on_cluster:
+        # Loads the compiled kernel, so that the progress bar times the work only.
+        exact.step_flat_batch(np.empty((0, 5)), settings["beta"], settings["rtol"],
+                              settings["atol"], full=True)
 
     n_computed = 0
     t_compute = 0.0

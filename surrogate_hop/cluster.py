@@ -28,7 +28,10 @@ from .errors import SurrogateHopError
 __all__ = ["connect", "map_ordered", "check_options", "WORKER_ENV", "TaskFailed"]
 
 WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
-              "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+              "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              # the worker's statistical profiler samples the task's stack every
+              # 10 ms under the GIL: a tenth of the time of a whole run
+              "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"}
 MAX_WORKERS = 1024
 CONNECT_TIMEOUT = "20s"
 INSTALL_HINT = "pip install \"surrogate-hop[cluster]\" (or \"dask[distributed]>=2024.1\")"
@@ -114,10 +117,12 @@ def connect(workers=None, scheduler=None, *, client=None, quiet=True):
             # the tasks in flight, and a worker that holds its next task starts
             # it at once instead of after a round trip to the scheduler (on a
             # busy machine that round trip cost a fifth of the throughput).
-            with dask.config.set({"distributed.scheduler.worker-saturation": float("inf")}):
+            with dask.config.set({"distributed.scheduler.worker-saturation": float("inf"),
+                                  "distributed.worker.profile.enabled": False}):
                 cluster = distributed.LocalCluster(
                     n_workers=workers, threads_per_worker=1, processes=True,
-                    env=dict(WORKER_ENV), dashboard_address=None, silence_logs=level)
+                    env=dict(WORKER_ENV), dashboard_address=None, silence_logs=level,
+                    preload=[__name__])     # dask_setup below, in every worker
             c = distributed.Client(cluster)
     except BaseException:
         if cluster is not None:
@@ -129,6 +134,17 @@ def connect(workers=None, scheduler=None, *, client=None, quiet=True):
         _quietly(c.close)
         if cluster is not None:
             _quietly(cluster.close)
+
+
+def dask_setup(worker):
+    """Run by a LocalCluster's workers as they start (``preload``): Ctrl-C in
+    a terminal reaches every process of the group, and the client alone
+    handles it (cancels the tasks, closes the file, stops the workers), so
+    the workers ignore SIGINT instead of dying mid-task with a traceback."""
+    import signal
+    import threading
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _quietly(close):

@@ -62,6 +62,11 @@ def test_workers_are_single_threaded(client):
     assert set(client.nthreads().values()) == {1}
 
 
+def test_local_workers_leave_ctrl_c_to_the_client(client):
+    ignored = client.run(lambda: signal.getsignal(signal.SIGINT) == signal.SIG_IGN)
+    assert list(ignored.values()) == [True, True]
+
+
 def test_dataset_on_the_cluster_equals_the_in_process_one(client, reference, tmp_path):
     path = tmp_path / "cl.h5"
     info = dataset.generate(path, progress=False, client=client, **SETTINGS)

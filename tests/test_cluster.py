@@ -18,6 +18,7 @@ import pytest
 distributed = pytest.importorskip("distributed")
 import cloudpickle  # noqa: E402 - a dependency of distributed
 
+from hdf5_files import assert_same_dataset
 from surrogate_hop import SurrogateHopError, cluster, compare, dataset  # noqa: E402
 from surrogate_hop.cli import main  # noqa: E402
 from surrogate_hop.planner import RunSpec, run_all  # noqa: E402
@@ -26,7 +27,6 @@ from surrogate_hop.planner import RunSpec, run_all  # noqa: E402
 cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 SETTINGS = dict(n=6000, seed=3, chunk_size=1000)
-ARRAYS = ("inputs", "outputs", "status", "stance", "chunk_done")
 
 
 @pytest.fixture(scope="module")
@@ -41,17 +41,6 @@ def reference(tmp_path_factory):
     path = tmp_path_factory.mktemp("ref") / "ref.h5"
     dataset.generate(path, progress=False, **SETTINGS)
     return path
-
-
-def assert_same_dataset(a, b):
-    with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
-        for name in ARRAYS:
-            x, y = fa[name][:], fb[name][:]
-            assert x.dtype == y.dtype and x.shape == y.shape, name
-            assert x.tobytes() == y.tobytes(), f"/{name} differs"
-        assert dict(fa.attrs).keys() == dict(fb.attrs).keys()
-        for key in fa.attrs:
-            assert np.array_equal(np.asarray(fa.attrs[key]), np.asarray(fb.attrs[key])), key
 
 
 def test_workers_are_single_threaded(client):
@@ -71,14 +60,14 @@ def test_dataset_on_the_cluster_equals_the_in_process_one(client, reference, tmp
     path = tmp_path / "cl.h5"
     info = dataset.generate(path, progress=False, client=client, **SETTINGS)
     assert info.complete and info.n_computed == SETTINGS["n"]
-    assert_same_dataset(reference, path)
+    assert_same_dataset(reference, path, attrs=True)
 
 
 def test_a_latin_hypercube_on_the_cluster_equals_the_in_process_one(client, tmp_path):
     kw = dict(n=2500, seed=5, chunk_size=1000, sampler="lhs", progress=False)
     dataset.generate(tmp_path / "a.h5", **kw)
     dataset.generate(tmp_path / "b.h5", client=client, **kw)
-    assert_same_dataset(tmp_path / "a.h5", tmp_path / "b.h5")
+    assert_same_dataset(tmp_path / "a.h5", tmp_path / "b.h5", attrs=True)
 
 
 def test_compute_chunk_is_the_chunk_of_the_file(reference):
@@ -113,7 +102,7 @@ def test_a_killed_workers_chunk_is_computed_again(client, reference, tmp_path):
                             _task=functools.partial(_dies_once, str(marker)), **SETTINGS)
     assert marker.exists()          # a worker did die
     assert info.complete
-    assert_same_dataset(reference, path)
+    assert_same_dataset(reference, path, attrs=True)
     client.wait_for_workers(2, timeout=60)   # the nanny restarted it
 
 
@@ -137,7 +126,7 @@ def test_a_failing_chunk_is_named_the_rest_written_and_resume_completes(
         assert not f.attrs["complete"]
     info = dataset.generate(path, progress=False, resume=True, **SETTINGS)
     assert info.n_computed == 1000 and info.complete
-    assert_same_dataset(reference, path)
+    assert_same_dataset(reference, path, attrs=True)
 
 
 def _interrupts_the_client(pid, task):
@@ -165,7 +154,7 @@ def test_ctrl_c_stops_and_leaves_the_file_resumable(client, tmp_path):
     info = dataset.generate(path, progress=False, resume=True, client=client, **kw)
     assert info.complete and info.n_computed == 1000 * int((~done).sum())
     dataset.generate(tmp_path / "ref.h5", progress=False, **kw)
-    assert_same_dataset(tmp_path / "ref.h5", path)
+    assert_same_dataset(tmp_path / "ref.h5", path, attrs=True)
 
 
 def test_the_cli_dataset_on_a_running_scheduler_equals_the_in_process_one(
@@ -174,7 +163,7 @@ def test_the_cli_dataset_on_a_running_scheduler_equals_the_in_process_one(
     code = main(["dataset", str(path), "-n", "6000", "--seed", "3", "--chunk", "1000",
                  "--quiet", "--scheduler", client.scheduler.address])
     assert code == 0, capsys.readouterr().err
-    assert_same_dataset(reference, path)
+    assert_same_dataset(reference, path, attrs=True)
 
 
 TERRAINS = (("stones", 1), ("mixed", 2))

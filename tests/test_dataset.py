@@ -15,13 +15,13 @@ import h5py
 import numpy as np
 import pytest
 
+from hdf5_files import assert_same_dataset
 from surrogate_hop import SurrogateHopError, dataset, exact
 
 SMALL = dict(n=3000, seed=1, chunk_size=512, progress=False)
 # The kill/interrupt runs: many small chunks, so a run is long enough
 # (a few seconds) to be stopped after its first chunk and before its last.
 BIG = dict(n=120_000, chunk_size=2000)
-ARRAYS = ("inputs", "outputs", "status", "stance", "chunk_done")
 TIMEOUT = 300  # s; generous: a cold numba cache compiles the kernels first
 
 
@@ -38,16 +38,6 @@ def big_reference(tmp_path_factory):
     path = tmp_path_factory.mktemp("ref") / "ref.h5"
     dataset.generate(path, progress=False, **BIG)
     return path
-
-
-def assert_same_file_rows(p, q):
-    """Every array of two dataset files equal byte for byte (NaNs included)."""
-    with h5py.File(p, "r") as a, h5py.File(q, "r") as b:
-        for name in ARRAYS:
-            x, y = a[name][:], b[name][:]
-            assert x.dtype == y.dtype and x.shape == y.shape, name
-            assert x.tobytes() == y.tobytes(), name
-        assert bool(a.attrs["complete"]) and bool(b.attrs["complete"])
 
 
 def cli(*args):
@@ -311,7 +301,7 @@ def test_interrupt_in_process_keeps_finished_chunks_and_resume_matches(tmp_path,
         dataset.generate(path, **SMALL)
     info = dataset.generate(path, resume=True, **SMALL)
     assert info.complete and info.n_computed == SMALL["n"] - 2 * 512
-    assert_same_file_rows(path, ref_path)
+    assert_same_dataset(path, ref_path)
 
     again = dataset.generate(path, resume=True, **SMALL)
     assert again.complete and again.n_computed == 0
@@ -381,7 +371,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path, big_reference
                          timeout=TIMEOUT)
     assert out.returncode == 0, out.stderr
     assert "complete" in out.stdout
-    assert_same_file_rows(path, big_reference)
+    assert_same_dataset(path, big_reference)
 
 
 def _default_signals():
@@ -415,7 +405,7 @@ def test_cli_interrupt_records_finished_chunks(tmp_path, big_reference, sig):
     # finished chunks are a prefix (the run stops after the chunk in flight)
     assert done[:done.sum()].all()
     dataset.generate(path, resume=True, progress=False, **BIG)
-    assert_same_file_rows(path, big_reference)
+    assert_same_dataset(path, big_reference)
 
 
 # -- errors ------------------------------------------------------------------

@@ -27,7 +27,7 @@ import h5py
 import numpy as np
 import pytest
 
-from hdf5_damage import flip_chunk
+from hdf5_files import flip_chunk
 from surrogate_hop import SurrogateHopError, compare, dataset, exact, files, surrogate
 from surrogate_hop.cli import main
 

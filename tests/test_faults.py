@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 import pytest
 
-from hdf5_damage import flip_chunk
+from hdf5_files import flip_chunk
 from surrogate_hop import SurrogateHopError, compare, dataset, exact, surrogate
 from surrogate_hop.cli import main
 from surrogate_hop.surrogate.fit import fit_arrays, parse_cells

@@ -49,16 +49,6 @@ def foothold_is_safe(terr, x_c):
     return bool(np.isfinite(d) and d >= FOOT_CLEARANCE)
 
 
-def in_safe_interval(terr, x_c):
-    """Whether ``x_c`` lies in a safe interval of the terrain cost (outside
-    the edge margins), to within FOOTHOLD_TOLERANCE."""
-    safe = terr.safe_intervals()
-    if not np.isfinite(x_c) or safe.shape[0] == 0:
-        return False
-    gap = np.maximum(safe[:, 0] - x_c, x_c - safe[:, 1])
-    return bool(np.min(gap) <= FOOTHOLD_TOLERANCE)
-
-
 def deviation(res, z1, final):
     """Inf-norm gap between the exact next apex and the plan (scaled on the
     final step, whose speed and height must meet the goal more tightly)."""

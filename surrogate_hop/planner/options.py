@@ -7,8 +7,7 @@ are in docs/tuning.md.
 import math
 from dataclasses import dataclass, fields
 
-import numpy as np
-
+from .. import checks
 from ..errors import SurrogateHopError
 from .nlp import Limits
 
@@ -74,25 +73,19 @@ class PlannerOptions:
     max_steps: object = None
 
     def __post_init__(self):
-        object.__setattr__(self, "foothold_backoff",
-                           _pair(self.foothold_backoff, "foothold_backoff", 0.0, 0.5))
-        _in_range(self.theta_backoff, "theta_backoff", 0.0, math.radians(10.0))
-        _in_range(self.backoff_gain, "backoff_gain", 0.0, 100.0)
-        _in_range(self.backoff_max, "backoff_max", 0.0, 0.5)
-        _in_range(self.viability_sigmas, "viability_sigmas", 0.0, 10.0)
-        object.__setattr__(self, "viability_margin",
-                           _pair(self.viability_margin, "viability_margin", 0.0, 0.5))
-        _in_range(self.touchdown_speed_min, "touchdown_speed_min", 0.0, 0.5)
-        _in_range(self.arrival_margin, "arrival_margin", 0.011, 0.5)
-        if not isinstance(self.recovery, bool):
-            raise SurrogateHopError(f"option recovery must be True or False, "
-                                    f"got {self.recovery!r}")
-        if self.max_steps is not None and (
-                isinstance(self.max_steps, bool)
-                or not isinstance(self.max_steps, (int, np.integer))
-                or not 1 <= self.max_steps <= 100_000):
-            raise SurrogateHopError(f"option max_steps must be a whole number from 1 to "
-                                    f"100000 or None, got {self.max_steps!r}")
+        set_ = lambda k, v: object.__setattr__(self, k, v)
+        set_("foothold_backoff", _pair(self.foothold_backoff, "foothold_backoff", 0.0, 0.5))
+        _number(self.theta_backoff, "theta_backoff", 0.0, math.radians(10.0))
+        _number(self.backoff_gain, "backoff_gain", 0.0, 100.0)
+        _number(self.backoff_max, "backoff_max", 0.0, 0.5)
+        _number(self.viability_sigmas, "viability_sigmas", 0.0, 10.0)
+        set_("viability_margin", _pair(self.viability_margin, "viability_margin", 0.0, 0.5))
+        _number(self.touchdown_speed_min, "touchdown_speed_min", 0.0, 0.5)
+        _number(self.arrival_margin, "arrival_margin", 0.011, 0.5)
+        checks.flag(self.recovery, "option recovery")
+        if self.max_steps is not None:
+            checks.whole_number(self.max_steps, "option max_steps", 1, 100_000,
+                                hint="or None: 2 D / D_min + 10")
 
     def planning_limits(self, limits):
         """``limits`` with the leg-angle bounds the planner plans against."""
@@ -111,11 +104,8 @@ class PlannerOptions:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def _in_range(value, name, lo, hi):
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
-            or not (math.isfinite(value) and lo <= value <= hi):
-        raise SurrogateHopError(f"option {name} must be a number in [{lo:g}, {hi:g}], "
-                                f"got {value!r}")
+def _number(value, name, lo, hi):
+    return checks.real_number(value, f"option {name}", lo, hi)
 
 
 def _pair(value, name, lo, hi):
@@ -123,6 +113,4 @@ def _pair(value, name, lo, hi):
     pair = tuple(value) if isinstance(value, (tuple, list)) else (value, value)
     if len(pair) != 2:
         raise SurrogateHopError(f"option {name} must be a number or a pair, got {value!r}")
-    for v in pair:
-        _in_range(v, name, lo, hi)
-    return float(pair[0]), float(pair[1])
+    return tuple(_number(v, name, lo, hi) for v in pair)

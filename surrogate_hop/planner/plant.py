@@ -8,29 +8,17 @@ hopper does: another leg gain, actuators that over- or under-deliver,
 noise on the measured apex, pushes. A controller is judged by what the
 plant does.
 """
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from .. import exact
+from .. import checks, exact
 from ..errors import SurrogateHopError
 
 SCALE_RANGE = (0.5, 1.5)    # force and angle scales a plant may have
 BETA_RANGE = (1.0, 400.0)   # leg gains a plant may have
 NOISE_MAX = 0.5             # largest apex noise sigma (the speed is about 1.1)
 PUSH_MAX = 1.0              # largest push on the apex speed
-MAX_SEED = 2 ** 63 - 1      # numpy's generators take any non-negative int; keep it in int64
-
-
-def _finite(value, name, lo, hi):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise SurrogateHopError(f"plant {name} must be a number, got {value!r}") from None
-    if not (math.isfinite(v) and lo <= v <= hi):
-        raise SurrogateHopError(f"plant {name} must lie in [{lo:g}, {hi:g}], got {value!r}")
-    return v
 
 
 @dataclass(frozen=True)
@@ -60,27 +48,26 @@ class Plant:
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)
-        set_("beta", _finite(self.beta, "beta", *BETA_RANGE))
-        set_("force_scale", _finite(self.force_scale, "force_scale", *SCALE_RANGE))
-        set_("angle_scale", _finite(self.angle_scale, "angle_scale", *SCALE_RANGE))
+        set_("beta", checks.real_number(self.beta, "plant beta", *BETA_RANGE))
+        set_("force_scale", checks.real_number(self.force_scale, "plant force_scale",
+                                               *SCALE_RANGE))
+        set_("angle_scale", checks.real_number(self.angle_scale, "plant angle_scale",
+                                               *SCALE_RANGE))
         noise = self.apex_noise
         pair = noise if isinstance(noise, (tuple, list, np.ndarray)) else (noise, noise)
         if len(pair) != 2:
             raise SurrogateHopError(f"plant apex_noise must be a number or a pair "
                                     f"(sigma_xd, sigma_y), got {noise!r}")
-        set_("apex_noise", tuple(_finite(s, "apex_noise", 0.0, NOISE_MAX) for s in pair))
+        set_("apex_noise", tuple(checks.real_number(s, "plant apex_noise", 0.0, NOISE_MAX)
+                                 for s in pair))
         pushes = []
         for p in self.pushes:
             if not isinstance(p, (tuple, list)) or len(p) != 2:
                 raise SurrogateHopError(f"a plant push is a pair (x, dxd), got {p!r}")
-            pushes.append((_finite(p[0], "push position", 0.0, 1e6),
-                           _finite(p[1], "push dxd", -PUSH_MAX, PUSH_MAX)))
+            pushes.append((checks.real_number(p[0], "plant push position", 0.0, 1e6),
+                           checks.real_number(p[1], "plant push dxd", -PUSH_MAX, PUSH_MAX)))
         set_("pushes", tuple(sorted(pushes)))
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) \
-                or not 0 <= self.seed <= MAX_SEED:
-            raise SurrogateHopError(f"plant seed must be a whole number from 0 to 2**63 - 1, "
-                                    f"got {self.seed!r}")
-        set_("seed", int(self.seed))
+        set_("seed", checks.seed(self.seed, "plant seed"))
 
     @property
     def nominal(self):
@@ -147,10 +134,7 @@ class PlantRun:
             What noise and pushes added to (xd, y).
         """
         p = self.plant
-        if p.nominal:
-            res = exact.step(z, u, terr)
-        else:
-            res = exact.step(z, self.executed_control(u), terr, beta=p.beta)
+        res = exact.step(z, self.executed_control(u), terr, beta=p.beta)
         if not res.success:
             return res, res.next_apex, np.zeros(2)
         d = np.zeros(2)

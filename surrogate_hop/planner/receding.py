@@ -163,7 +163,7 @@ def warm_up(model, limits=None):
 
 def _floats(a):
     """A list of floats for JSON, None for NaN."""
-    return [float(v) if math.isfinite(v) else None for v in a]
+    return [_none_if_nan(v) for v in a]
 
 
 def step_record(z0, res, plan_time, check, planner_N, done=None, next_apex=None,
@@ -300,6 +300,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     hp = HorizonPlanner(model, limits, horizon, extra_steps=extra_steps, options=options)
     hp.prepare()    # every N's QP set up before the first apex
     executor = plant.start()
+    nominal = plant.nominal     # then the checked step is what the plant does
     errors = tightening.DisturbanceEstimate()
     steps, status, detail, failed = [], "max_steps", None, None
     counters = new_counters()
@@ -325,7 +326,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
         res, check = choice.result, choice.check
         hp.previous = choice.candidate     # None after a recovery: nothing to shift
         plan_steps = choice.candidate.N if choice.candidate is not None else 0
-        if plant.nominal:
+        if nominal:
             done, z_next, disturbance = res, res.next_apex.copy(), np.zeros(2)
         else:
             done, z_next, disturbance = executor.execute(z, res.control, terr)
@@ -348,7 +349,7 @@ def run(terr, planner="surrogate", horizon=4.0, *, surrogate=None, start=None,
     # cannot be asked to (its noise comes after the last step): it succeeds
     # by arriving, and its final apex error is recorded.
     success = status == "ok" and bool(steps)
-    if success and plant.nominal:
+    if success and nominal:
         success = (abs(z[1] - goal[0]) <= chk.FINAL_TOLERANCE
                    and abs(z[2] - goal[1]) <= chk.FINAL_TOLERANCE)
     if status == "ok" and not success:
